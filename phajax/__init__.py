@@ -1,0 +1,28 @@
+"""phajax: a JAX differentiable simulator of a pump-controlled hydraulic actuator (PHA).
+
+float64 is switched on at import: pressures of 1e5–1e6 Pa meet a compressibility of 1e-9 1/Pa
+in one equation (docs/decisions.md). Set the environment variable ``PHAJAX_X64=0`` before
+importing to leave JAX's setting alone.
+"""
+
+import os as _os
+
+import jax as _jax
+
+if _os.environ.get("PHAJAX_X64", "1") != "0":
+    _jax.config.update("jax_enable_x64", True)
+
+from .case import CaseError, LoadedCase, paper_case  # noqa: E402
+from .case import load as load_case  # noqa: E402
+from .conditions import condition_38, lemma1_bounds, theorem1  # noqa: E402
+from .controllers import REGISTRY as CONTROLLERS  # noqa: E402
+from .metrics import report  # noqa: E402
+from .params import Mismatch, ModelParams, PlantParams, coefficients, model_coefficients  # noqa: E402
+from .references import Reference  # noqa: E402
+from .simulate import Case, Metrics, Result, SimConfig, Trajectory, simulate  # noqa: E402
+
+__all__ = [
+    "Case", "CaseError", "CONTROLLERS", "LoadedCase", "Metrics", "Mismatch", "ModelParams", "PlantParams",
+    "Reference", "Result", "SimConfig", "Trajectory", "coefficients", "condition_38", "lemma1_bounds",
+    "load_case", "model_coefficients", "paper_case", "report", "simulate", "theorem1",
+]

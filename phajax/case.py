@@ -1,0 +1,223 @@
+"""Case files (TOML) → validated :class:`~phajax.simulate.Case` and :class:`~phajax.simulate.SimConfig`.
+
+Every key is optional; a missing one takes the paper's value (section 5.1). SI units throughout.
+Bad input raises :class:`CaseError` with one line naming the key, the value and what is allowed.
+
+    [plant]           m, A, D, Km, V01, V02, beta_e, Ct, friction = [γ1, …, γ6]
+    [model_mismatch]  b1, b2, b3                    (factors on the controller's b1, b2, b3)
+    [reference]       kind = "arctan-sine" | "sine", amplitude [m], omega [rad/s]
+    [disturbance]     kind = "paper" | "none"
+    [controller]      kind = "spc" | "rnc" | "bdc", and that law's gains by the paper's names
+    [constraint]      kb [m]
+    [sim]             T, dt, sample_dt [s], window = [t0, t1] [s], observer = "derivative" | "printed"
+    [initial]         y [m], v [m/s], dp [Pa]       (plant state at t = 0; default at rest at 0)
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jax.numpy as jnp
+
+from . import controllers
+from .conditions import COND38_RTOL
+from .params import (
+    Friction,
+    Mismatch,
+    ModelParams,
+    PlantParams,
+    no_disturbance,
+    paper_disturbance,
+    paper_mismatch,
+    paper_plant,
+)
+from .plant import PlantState
+from .references import KINDS as REFERENCE_KINDS
+from .references import Reference, paper_reference
+from .simulate import Case, SimConfig
+
+
+class CaseError(ValueError):
+    """A bad case: the message is one line naming the key, the value and what is allowed."""
+
+
+@dataclass(frozen=True)
+class LoadedCase:
+    case: Case
+    config: SimConfig
+    controller: str
+
+
+SECTIONS = {
+    "plant": {"m", "A", "D", "Km", "V01", "V02", "beta_e", "Ct", "friction"},
+    "model_mismatch": {"b1", "b2", "b3"},
+    "reference": {"kind", "amplitude", "omega"},
+    "disturbance": {"kind"},
+    "controller": None,  # depends on kind
+    "constraint": {"kb"},
+    "sim": {"T", "dt", "sample_dt", "window", "observer"},
+    "initial": {"y", "v", "dp"},
+}
+
+DISTURBANCES = {"paper": paper_disturbance, "none": no_disturbance}
+
+
+def _number(key: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise CaseError(f"{key} = {v!r}: must be a number")
+    v = float(v)
+    if not math.isfinite(v):
+        raise CaseError(f"{key} = {v!r}: must be finite")
+    return v
+
+
+def _positive(key: str, v: Any) -> float:
+    v = _number(key, v)
+    if v <= 0:
+        raise CaseError(f"{key} = {v!r}: must be > 0")
+    return v
+
+
+def _nonneg(key: str, v: Any) -> float:
+    v = _number(key, v)
+    if v < 0:
+        raise CaseError(f"{key} = {v!r}: must be >= 0")
+    return v
+
+
+def _choice(key: str, v: Any, allowed) -> str:
+    if not isinstance(v, str) or v not in allowed:
+        raise CaseError(f"{key} = {v!r}: must be one of {', '.join(repr(a) for a in allowed)}")
+    return v
+
+
+def _section(raw: dict, name: str) -> dict:
+    sec = raw.get(name, {})
+    if not isinstance(sec, dict):
+        raise CaseError(f"[{name}] = {sec!r}: must be a table")
+    allowed = SECTIONS[name]
+    if allowed is not None:
+        for k in sec:
+            if k not in allowed:
+                raise CaseError(f"{name}.{k}: unknown key; allowed: {', '.join(sorted(allowed))}")
+    return sec
+
+
+def _a(x: float):
+    return jnp.asarray(x, dtype=float)
+
+
+def parse(raw: dict) -> LoadedCase:
+    """Validate a case given as a dict (the parsed TOML) and build the pytrees."""
+    for k in raw:
+        if k not in SECTIONS:
+            raise CaseError(f"[{k}]: unknown section; allowed: {', '.join(SECTIONS)}")
+
+    # --- plant -----------------------------------------------------------------------------
+    sp = _section(raw, "plant")
+    base = paper_plant()
+    vals = {}
+    for key in ("m", "A", "D", "Km", "V01", "V02", "beta_e"):
+        vals[key] = _positive(f"plant.{key}", sp.get(key, float(getattr(base, key))))
+    vals["Ct"] = _nonneg("plant.Ct", sp.get("Ct", float(base.Ct)))
+    fr = sp.get("friction", [float(x) for x in base.friction])
+    if not isinstance(fr, list) or len(fr) != 6:
+        raise CaseError(f"plant.friction = {fr!r}: must be a list of 6 numbers [γ1, …, γ6]")
+    fr = [_nonneg(f"plant.friction[{i + 1}]", x) for i, x in enumerate(fr)]
+
+    sd = _section(raw, "disturbance")
+    dist = DISTURBANCES[_choice("disturbance.kind", sd.get("kind", "paper"), list(DISTURBANCES))]()
+
+    plant = PlantParams(**{k: _a(v) for k, v in vals.items()}, friction=Friction(*map(_a, fr)),
+                        disturbance=dist)
+
+    sm = _section(raw, "model_mismatch")
+    mm0 = paper_mismatch()
+    mm = Mismatch(*(_a(_positive(f"model_mismatch.{k}", sm.get(k, float(getattr(mm0, k)))))
+                    for k in ("b1", "b2", "b3")))
+
+    # --- reference and constraint ----------------------------------------------------------
+    sr = _section(raw, "reference")
+    r0 = paper_reference()
+    kind = _choice("reference.kind", sr.get("kind", r0.kind), sorted(REFERENCE_KINDS))
+    amp = _nonneg("reference.amplitude", sr.get("amplitude", float(r0.amplitude)))
+    omega = _positive("reference.omega", sr.get("omega", float(r0.omega)))
+    reference = Reference(_a(amp), _a(omega), kind)
+
+    sc = _section(raw, "constraint")
+    kb = _positive("constraint.kb", sc.get("kb", 1.2e-3))
+
+    si = _section(raw, "initial")
+    y0 = _number("initial.y", si.get("y", 0.0))
+    v0 = _number("initial.v", si.get("v", 0.0))
+    p0 = _number("initial.dp", si.get("dp", 0.0))
+    e1_0 = y0 - float(reference(_a(0.0)).yd)
+    if abs(e1_0) >= kb:
+        raise CaseError(f"initial.y = {y0!r}: the initial error |e1(0)| = {abs(e1_0):.6g} m must be < constraint.kb = {kb!r}")
+
+    # the chamber volumes must stay positive over the stroke the loop can reach, |y| <= max|y_d| + kb
+    stroke = amp * (1.0 if kind == "sine" else (math.pi / 4) / 0.7854) + kb
+    stroke = max(stroke, abs(y0))
+    if vals["V01"] - vals["A"] * stroke <= 0:
+        raise CaseError(f"plant.V01 = {vals['V01']!r}: V01 − A·y must stay > 0 for |y| <= {stroke:.6g} m (needs V01 > {vals['A'] * stroke:.6g})")
+    if vals["V02"] - vals["A"] * stroke <= 0:
+        raise CaseError(f"plant.V02 = {vals['V02']!r}: V02 − A·y must stay > 0 for |y| <= {stroke:.6g} m (needs V02 > {vals['A'] * stroke:.6g})")
+
+    # --- controller --------------------------------------------------------------------------
+    sctl = raw.get("controller", {})
+    if not isinstance(sctl, dict):
+        raise CaseError(f"[controller] = {sctl!r}: must be a table")
+    name = _choice("controller.kind", sctl.get("kind", "spc"), list(controllers.REGISTRY))
+    ctl = controllers.get(name)
+    fields = ctl.gains_type._fields
+    for k in sctl:
+        if k != "kind" and k not in fields:
+            raise CaseError(f"controller.{k}: not a gain of {name}; allowed: {', '.join(fields)}")
+    preset = ctl.preset()
+    gains = ctl.gains_type(*(_a(_positive(f"controller.{k}", sctl.get(k, float(getattr(preset, k)))))
+                             for k in fields))
+    if name == "spc":
+        rmax = float(gains.r) * (kb - abs(e1_0))
+        if float(gains.rho) > rmax * (1.0 + COND38_RTOL):
+            raise CaseError(f"controller.rho = {float(gains.rho)!r}: condition (38) needs rho <= r·(kb − |e1(0)|) = {rmax:.6g}")
+
+    # --- sim ----------------------------------------------------------------------------------
+    ss = _section(raw, "sim")
+    d = SimConfig()
+    T = _positive("sim.T", ss.get("T", d.T))
+    dt = _positive("sim.dt", ss.get("dt", d.dt))
+    sample_dt = _positive("sim.sample_dt", ss.get("sample_dt", d.sample_dt))
+    window = ss.get("window", [min(d.window[0], 0.8 * T), min(d.window[1], T)] if "T" in ss else list(d.window))
+    if not isinstance(window, list) or len(window) != 2:
+        raise CaseError(f"sim.window = {window!r}: must be [t0, t1] in seconds")
+    window = (_nonneg("sim.window[0]", window[0]), _positive("sim.window[1]", window[1]))
+    observer = ss.get("observer", d.observer)
+    try:
+        config = SimConfig(T=T, dt=dt, sample_dt=sample_dt, window=window, observer=observer)
+    except ValueError as err:
+        raise CaseError(str(err)) from None
+
+    model = ModelParams(nominal=plant, mismatch=mm)
+    x0 = PlantState(_a(y0), _a(v0), _a(p0))
+    return LoadedCase(Case(plant, model, reference, gains, _a(kb), x0), config, name)
+
+
+def load(path: str | Path) -> LoadedCase:
+    """Read and validate a TOML case file."""
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise CaseError(f"case file {str(path)!r}: not found") from None
+    except tomllib.TOMLDecodeError as err:
+        raise CaseError(f"case file {str(path)!r}: not valid TOML ({err})") from None
+    return parse(raw)
+
+
+def paper_case(controller: str = "spc", **sim) -> LoadedCase:
+    """The paper's simulation case (section 5.1) for one controller; ``sim`` overrides [sim] keys."""
+    return parse({"controller": {"kind": controller}, "sim": dict(sim)})

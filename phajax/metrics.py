@@ -1,0 +1,82 @@
+"""Performance indices (80)–(82) and constraint results, and their report in the paper's units.
+
+The simulator accumulates the metrics inside its scan (:class:`phajax.simulate.Metrics`, SI);
+this module converts them for reports and recomputes them from a saved trajectory, which the
+tests use as a cross-check.
+
+Readings (docs/decisions.md):
+
+* MAX (80) = max |e1(i)| over the window samples, reported in mm (the tables' "mm·s" is a slip).
+* ISE (81) = Σ e1(i)²·Ts, reported in mm²·s.
+* ITAE (82) = Σ |e1(i)|·(i·Ts)·Ts with i = 1…N counted from the window start, reported in
+  mm·s². As printed, (82) has no second Ts and e1 in m, giving "m·s"; with Ts = 1 ms the two
+  numbers coincide (1e-3 m/mm × 1/1e-3 s), which is why the paper's tables can say m·s.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .simulate import Metrics, SimConfig, Trajectory
+
+M_TO_MM = 1e3
+
+
+def _time_or_none(x):
+    x = float(x)
+    return None if math.isinf(x) else x
+
+
+def report(m: Metrics) -> dict:
+    """metrics.json fields: MAX in mm, ISE in mm²·s, ITAE in mm·s², times in s (null = never)."""
+    out = {
+        "max_mm": float(m.max_abs_e1) * M_TO_MM,
+        "ise_mm2s": float(m.ise) * M_TO_MM**2,
+        "itae": float(m.itae) * M_TO_MM,
+        "violated": bool(m.violated),
+        "first_violation_s": _time_or_none(m.first_violation_s),
+        "barrier_breached": None if m.barrier_breached is None else bool(m.barrier_breached),
+        "first_breach_s": None if m.first_breach_s is None else _time_or_none(m.first_breach_s),
+        "max_s_over_rho": None if m.max_s_over_rho is None else float(m.max_s_over_rho),
+        "max_abs_u": float(m.max_abs_u),
+        "finite": bool(m.finite),
+    }
+    return out
+
+
+UNITS = {"max_mm": "mm", "ise_mm2s": "mm^2*s", "itae": "mm*s^2 (= the paper's 'm*s' at Ts = 1 ms)",
+         "first_violation_s": "s", "first_breach_s": "s", "max_abs_u": "V"}
+
+
+def window_indices(traj_t: np.ndarray, config: SimConfig) -> np.ndarray:
+    i0, i1 = config.window_samples
+    i = np.arange(len(traj_t))
+    return (i > i0) & (i <= i1)
+
+
+def from_trajectory(traj: Trajectory, config: SimConfig) -> dict:
+    """MAX [m], ISE [m²·s] and ITAE [m·s²] recomputed in numpy from the saved samples."""
+    e1 = np.asarray(traj.signals.e1)
+    w = window_indices(np.asarray(traj.t), config)
+    i0, _ = config.window_samples
+    ts = config.sample_dt
+    idx = np.arange(len(e1))[w] - i0
+    return {
+        "max_abs_e1": float(np.max(np.abs(e1[w]))),
+        "ise": float(np.sum(e1[w] ** 2) * ts),
+        "itae": float(np.sum(np.abs(e1[w]) * idx * ts) * ts),
+    }
+
+
+def trajectory_arrays(traj: Trajectory) -> dict:
+    """The arrays of trajectory.npz (SI): t, y, yd, e1, e2, v, x3, u, d1, d1_hat, d2, d2_hat, and the law's parts."""
+    s = traj.signals
+    out = {
+        "t": traj.t, "y": traj.y, "yd": s.yd, "e1": s.e1, "e2": s.e2, "v": traj.v, "x3": traj.x3,
+        "u": s.u, "d1": s.d1, "d1_hat": s.d1_hat, "d2": s.d2, "d2_hat": s.d2_hat,
+    }
+    for k, v in s.parts.items():
+        out[k] = v
+    return {k: np.asarray(v) for k, v in out.items()}

@@ -1,0 +1,108 @@
+"""The two disturbance observers (DOBs) of eq. (16), l_i = 1/(ε·h_i) as in eq. (19).
+
+Two readings of eq. (16) are offered; ``docs/decisions.md`` gives the reasoning.
+
+``"derivative"`` (default, the reading that eqs. (18) and (59) require)::
+
+    d̂1' = l1·(ẋ2 − [a1·x3 + d̂1])
+    d̂2' = l2·(ε·ẋ3 − [b1·u − b2·x2 − b3·x3 + d̂2])
+
+so that d̃i' = −li·d̃i + ḋi exactly, eq. (18). It needs no acceleration or pressure rate: with the
+auxiliary states z1 = d̂1 − l1·x2 and z2 = d̂2 − l2·ε·x3 (the usual nonlinear-DOB construction)
+
+    z1' = −l1·(a1·x3 + d̂1),      z2' = −l2·(b1·u − b2·x2 − b3·x3 + d̂2).
+
+``"printed"`` (eq. (16) read literally, x̂2 and x̂3 integrated observer states)::
+
+    x̂2' = a1·x3 + d̂1,   d̂1' = l1·(x2 − x̂2)
+    ε·x̂3' = b1·u − b2·x2 − b3·x3 + d̂2,   d̂2' = l2·ε·(x3 − x̂3)
+
+whose error obeys d̃1'' = −l1·d̃1 + d̈1: an undamped oscillator at √l1, not eq. (18).
+
+Both use the controller's model coefficients (mismatched b1, b2, b3), never the plant's.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax.numpy as jnp
+
+from .params import Coefficients
+from .signals import Estimates, Measurement
+
+
+def observer_gains(c: Coefficients, h1, h2):
+    """l1, l2 from eq. (19): ε·h_i·l_i = 1."""
+    return 1.0 / (c.eps * h1), 1.0 / (c.eps * h2)
+
+
+# --- the derivative reading (default) -----------------------------------------------------------
+
+
+class DerivativeState(NamedTuple):
+    z1: jnp.ndarray  # d̂1 − l1·x2 [m/s²]
+    z2: jnp.ndarray  # d̂2 − l2·ε·x3 [1/s]
+
+
+def _derivative_init(c: Coefficients, h1, h2, meas: Measurement) -> DerivativeState:
+    l1, l2 = observer_gains(c, h1, h2)
+    # d̂1(0) = d̂2(0) = 0
+    return DerivativeState(z1=-l1 * meas.v, z2=-l2 * c.eps * meas.dp)
+
+
+def _derivative_estimates(c: Coefficients, h1, h2, st: DerivativeState, meas: Measurement) -> Estimates:
+    l1, l2 = observer_gains(c, h1, h2)
+    return Estimates(d1_hat=st.z1 + l1 * meas.v, d2_hat=st.z2 + l2 * c.eps * meas.dp)
+
+
+def _derivative_rhs(c, h1, h2, st: DerivativeState, meas: Measurement, u, est: Estimates):
+    l1, l2 = observer_gains(c, h1, h2)
+    return DerivativeState(
+        z1=-l1 * (c.a1 * meas.dp + est.d1_hat),
+        z2=-l2 * (c.b1 * u - c.b2 * meas.v - c.b3 * meas.dp + est.d2_hat),
+    )
+
+
+# --- eq. (16) as printed (documented option) ----------------------------------------------------
+
+
+class PrintedState(NamedTuple):
+    x2_hat: jnp.ndarray  # [m/s]
+    d1_hat: jnp.ndarray  # [m/s²]
+    x3_hat: jnp.ndarray  # [Pa]
+    d2_hat: jnp.ndarray  # [1/s]
+
+
+def _printed_init(c, h1, h2, meas: Measurement) -> PrintedState:
+    zero = jnp.zeros_like(meas.v)
+    return PrintedState(x2_hat=meas.v, d1_hat=zero, x3_hat=meas.dp, d2_hat=zero)
+
+
+def _printed_estimates(c, h1, h2, st: PrintedState, meas: Measurement) -> Estimates:
+    return Estimates(d1_hat=st.d1_hat, d2_hat=st.d2_hat)
+
+
+def _printed_rhs(c, h1, h2, st: PrintedState, meas: Measurement, u, est: Estimates):
+    l1, l2 = observer_gains(c, h1, h2)
+    return PrintedState(
+        x2_hat=c.a1 * meas.dp + st.d1_hat,
+        d1_hat=l1 * (meas.v - st.x2_hat),
+        x3_hat=(c.b1 * u - c.b2 * meas.v - c.b3 * meas.dp + st.d2_hat) / c.eps,
+        d2_hat=l2 * c.eps * (meas.dp - st.x3_hat),
+    )
+
+
+class Observer(NamedTuple):
+    """A DOB as pure functions of (model coefficients, h1, h2, state, measurement, …)."""
+
+    name: str
+    init: Callable
+    estimates: Callable
+    rhs: Callable
+
+
+OBSERVERS: dict[str, Observer] = {
+    "derivative": Observer("derivative", _derivative_init, _derivative_estimates, _derivative_rhs),
+    "printed": Observer("printed", _printed_init, _printed_estimates, _printed_rhs),
+}

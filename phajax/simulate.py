@@ -1,0 +1,332 @@
+"""The closed loop as one jit-compiled scan: measure → observe → control → integrate.
+
+Continuous-time semantics (as the paper's Simulink run): the control law is evaluated inside
+every stage of a fixed-step classical RK4, and the observer and controller states are integrated
+with the plant as one ODE. The outer scan runs over the output samples (every
+``config.sample_dt``, the paper's T_s = 1 ms); each sample interval holds ``n_sub`` RK4 steps.
+
+Written for one trajectory; batch with ``jax.vmap(simulate, in_axes=(0, None))`` over a batched
+:class:`Case`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from functools import partial
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+
+from . import plant as plant_mod
+from .controllers import for_gains
+from .observers import OBSERVERS
+from .params import ModelParams, PlantParams, model_coefficients
+from .plant import PlantState
+from .references import Reference
+from .signals import Measurement
+
+DEFAULT_DT = 2.5e-4  # [s]; chosen by the convergence study in docs/convergence.md
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Case:
+    """Everything numeric that defines one closed-loop run: a pytree, so it vmaps and differentiates.
+
+    ``gains`` is the Gains NamedTuple of one controller (its type picks the control law).
+    ``kb`` [m] is the tracking-error bound of eq. (11); ``x0`` the plant's initial state.
+    """
+
+    plant: PlantParams
+    model: ModelParams
+    reference: Reference
+    gains: object
+    kb: jnp.ndarray
+    x0: PlantState
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Static settings: changing one recompiles.
+
+    T: horizon [s]; dt: RK4 step [s]; sample_dt: output and metric sampling period [s], a whole
+    multiple of dt; window: (t0, t1) [s] over which MAX, ISE and ITAE are taken, samples with
+    t0 < t ≤ t1; observer: ``"derivative"`` (default) or ``"printed"`` reading of eq. (16).
+    """
+
+    T: float = 20.0
+    dt: float = DEFAULT_DT
+    sample_dt: float = 1e-3
+    window: tuple = (16.0, 20.0)
+    observer: str = "derivative"
+
+    def __post_init__(self):
+        for key in ("T", "dt", "sample_dt"):
+            v = getattr(self, key)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"sim.{key} = {v!r} must be a finite number > 0")
+        if self.dt > self.sample_dt * (1 + 1e-12):
+            raise ValueError(f"sim.dt = {self.dt!r} must not exceed sim.sample_dt = {self.sample_dt!r}")
+        if abs(self.n_sub * self.dt - self.sample_dt) > 1e-9 * self.sample_dt:
+            raise ValueError(f"sim.dt = {self.dt!r} must divide sim.sample_dt = {self.sample_dt!r} into whole steps")
+        if abs(self.n_samples * self.sample_dt - self.T) > 1e-9 * self.T:
+            raise ValueError(f"sim.T = {self.T!r} must be a whole number of samples of {self.sample_dt!r} s")
+        t0, t1 = self.window
+        if not (0.0 <= t0 < t1 <= self.T * (1 + 1e-12)):
+            raise ValueError(f"sim.window = {list(self.window)!r} must satisfy 0 <= t0 < t1 <= T = {self.T!r}")
+        if self.observer not in OBSERVERS:
+            raise ValueError(f"sim.observer = {self.observer!r} is not known; allowed: {', '.join(OBSERVERS)}")
+
+    @property
+    def n_sub(self) -> int:
+        return max(1, round(self.sample_dt / self.dt))
+
+    @property
+    def n_samples(self) -> int:
+        return round(self.T / self.sample_dt)
+
+    @property
+    def window_samples(self) -> tuple[int, int]:
+        return round(self.window[0] / self.sample_dt), round(self.window[1] / self.sample_dt)
+
+
+class LoopState(NamedTuple):
+    """The state of the closed-loop ODE, integrated as one by RK4."""
+
+    plant: PlantState
+    observer: object  # observers.DerivativeState or PrintedState
+    controller: object  # () or the law's own state (BDC: dynamic-surface filters)
+
+
+class Signals(NamedTuple):
+    """Outputs of the loop at one instant (all SI)."""
+
+    yd: jnp.ndarray
+    e1: jnp.ndarray  # y − y_d [m]
+    e2: jnp.ndarray  # ẏ − ẏ_d [m/s]
+    u: jnp.ndarray  # [V]
+    d1: jnp.ndarray  # mismatched uncertainty as the DOB's model sees it, ẋ2 − a1·x3 [m/s²]
+    d1_hat: jnp.ndarray
+    d2: jnp.ndarray  # matched uncertainty as the DOB's model sees it, ε·ẋ3 − (b1u − b2x2 − b3x3) [1/s]
+    d2_hat: jnp.ndarray
+    parts: dict  # the law's named internal signals
+    barrier_ratio: Optional[jnp.ndarray]  # |s|/ρ for SPC, None otherwise
+
+
+def loop_rhs(case: Case, observer, t, x: LoopState):
+    """Time derivative of the closed loop and its output signals at (t, x)."""
+    law = for_gains(case.gains)
+    p = x.plant
+    meas = Measurement(y=p.x1, v=p.x2, dp=p.x3)  # full-state measurement in the core
+    ref = case.reference(t)
+    c = model_coefficients(case.model, meas.y)
+    g = case.gains
+    est = observer.estimates(c, g.h1, g.h2, x.observer, meas)
+    out = law.law(g, c, x.controller, meas, ref, est)
+    dplant = plant_mod.rhs(case.plant, t, p, out.u)
+    dobs = observer.rhs(c, g.h1, g.h2, x.observer, meas, out.u, est)
+    sig = Signals(
+        yd=ref.yd,
+        e1=meas.y - ref.yd,
+        e2=meas.v - ref.yd1,
+        u=out.u,
+        d1=dplant.x2 - c.a1 * p.x3,
+        d1_hat=est.d1_hat,
+        d2=c.eps * dplant.x3 - (c.b1 * out.u - c.b2 * p.x2 - c.b3 * p.x3),
+        d2_hat=est.d2_hat,
+        parts=out.parts,
+        barrier_ratio=out.barrier_ratio,
+    )
+    return LoopState(dplant, dobs, out.state_dot), sig
+
+
+def initial_state(case: Case, observer) -> LoopState:
+    law = for_gains(case.gains)
+    p = case.x0
+    meas = Measurement(y=p.x1, v=p.x2, dp=p.x3)
+    c = model_coefficients(case.model, meas.y)
+    g = case.gains
+    obs = observer.init(c, g.h1, g.h2, meas)
+    est = observer.estimates(c, g.h1, g.h2, obs, meas)
+    ctrl = law.init(g, c, meas, case.reference(jnp.zeros_like(p.x1)), est)
+    return LoopState(p, obs, ctrl)
+
+
+def _axpy(a, dx, x):
+    return jax.tree.map(lambda xi, di: xi + a * di, x, dx)
+
+
+def rk4_step(f, t, x, dt):
+    """One classical RK4 step of dx/dt = f(t, x)[0]; also returns the outputs at (t, x)."""
+    k1, sig = f(t, x)
+    k2, _ = f(t + 0.5 * dt, _axpy(0.5 * dt, k1, x))
+    k3, _ = f(t + 0.5 * dt, _axpy(0.5 * dt, k2, x))
+    k4, _ = f(t + dt, _axpy(dt, k3, x))
+    x_new = jax.tree.map(lambda xi, a, b, c, d: xi + dt / 6.0 * (a + 2.0 * b + 2.0 * c + d), x, k1, k2, k3, k4)
+    return x_new, sig
+
+
+class Status(NamedTuple):
+    """Running checks, updated at every RK4 step (times in s; +inf means 'never')."""
+
+    first_violation: jnp.ndarray  # first t with |e1| ≥ kb
+    first_breach: jnp.ndarray  # first t with |s| ≥ ρ (SPC)
+    max_ratio: jnp.ndarray  # max |s|/ρ so far (SPC)
+    finite: jnp.ndarray  # every state so far finite; a non-finite step is rejected and the state held
+
+
+class Accum(NamedTuple):
+    """Metrics over the window, accumulated at the sample instants (SI)."""
+
+    max_abs_e1: jnp.ndarray  # [m]
+    ise: jnp.ndarray  # Σ e1²·Ts [m²·s]
+    itae: jnp.ndarray  # Σ |e1|·(i·Ts)·Ts, i counted from the window start [m·s²]
+    max_abs_u: jnp.ndarray  # over the whole run [V]
+
+
+class Carry(NamedTuple):
+    # evolving state
+    k: jnp.ndarray  # RK4 step counter; t = k·dt
+    x: LoopState
+    # statistics
+    status: Status
+    accum: Accum
+
+
+class Metrics(NamedTuple):
+    """Per-trajectory results (SI; :func:`phajax.metrics.report` converts to the paper's mm)."""
+
+    max_abs_e1: jnp.ndarray  # MAX, eq. (80) [m]
+    ise: jnp.ndarray  # ISE, eq. (81) [m²·s]
+    itae: jnp.ndarray  # ITAE, eq. (82) read as Σ|e1|·(i·Ts)·Ts [m·s²]
+    max_abs_u: jnp.ndarray  # [V]
+    violated: jnp.ndarray  # |e1| ≥ kb at some step
+    first_violation_s: jnp.ndarray  # +inf if never
+    barrier_breached: Optional[jnp.ndarray]  # |s| ≥ ρ at some step (SPC only, else None)
+    first_breach_s: Optional[jnp.ndarray]
+    max_s_over_rho: Optional[jnp.ndarray]
+    finite: jnp.ndarray
+
+
+class Trajectory(NamedTuple):
+    """Signals at the sample instants t = 0, Ts, …, T (SI)."""
+
+    t: jnp.ndarray
+    y: jnp.ndarray
+    v: jnp.ndarray
+    x3: jnp.ndarray
+    signals: Signals
+
+
+class Result(NamedTuple):
+    trajectory: Optional[Trajectory]
+    metrics: Metrics
+
+
+def _all_finite(tree) -> jnp.ndarray:
+    leaves = jax.tree.leaves(tree)
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in leaves]))
+
+
+def _update_status(st: Status, t, sig: Signals, kb, ok) -> Status:
+    viol = jnp.abs(sig.e1) >= kb
+    first_violation = jnp.where(viol & jnp.isinf(st.first_violation), t, st.first_violation)
+    if sig.barrier_ratio is None:
+        first_breach, max_ratio = st.first_breach, st.max_ratio
+    else:
+        br = sig.barrier_ratio
+        first_breach = jnp.where((br >= 1.0) & jnp.isinf(st.first_breach), t, st.first_breach)
+        max_ratio = jnp.maximum(st.max_ratio, br)
+    return Status(first_violation, first_breach, max_ratio, st.finite & ok)
+
+
+def _accumulate(acc: Accum, i, sig: Signals, config: SimConfig) -> Accum:
+    i0, i1 = config.window_samples
+    ts = config.sample_dt
+    w = (i > i0) & (i <= i1)
+    ae = jnp.abs(sig.e1)
+    return Accum(
+        max_abs_e1=jnp.where(w, jnp.maximum(acc.max_abs_e1, ae), acc.max_abs_e1),
+        ise=acc.ise + jnp.where(w, sig.e1**2 * ts, 0.0),
+        itae=acc.itae + jnp.where(w, ae * (i - i0).astype(ae.dtype) * ts * ts, 0.0),
+        max_abs_u=jnp.maximum(acc.max_abs_u, jnp.abs(sig.u)),
+    )
+
+
+def canonical(case: Case) -> Case:
+    """Every leaf as a strongly typed float array (the default float: float64 with x64 on).
+
+    Python floats and weakly typed arrays would otherwise each compile their own version.
+    """
+    dtype = jnp.result_type(float)
+    return jax.tree.map(lambda x: jnp.asarray(x, dtype=dtype), case)
+
+
+def simulate(case: Case, config: SimConfig = SimConfig(), *, save: bool = True) -> Result:
+    """Simulate one closed loop (jit-compiled; ``config`` and ``save`` are static).
+
+    ``save=False`` keeps only the metrics, for large batches. Batch with ``jax.vmap``.
+    """
+    return _simulate(canonical(case), config, save=save)
+
+
+@partial(jax.jit, static_argnames=("config", "save"))
+def _simulate(case: Case, config: SimConfig, *, save: bool) -> Result:
+    observer = OBSERVERS[config.observer]
+    dt = config.dt
+    f = partial(loop_rhs, case, observer)
+    x0 = initial_state(case, observer)
+    dtype = case.x0.x1.dtype
+    inf = jnp.asarray(jnp.inf, dtype)
+    zero = jnp.zeros((), dtype)
+    status0 = Status(inf, inf, zero, jnp.asarray(True))
+    accum0 = Accum(zero, zero, zero, zero)
+
+    def step(c: Carry):
+        t = c.k.astype(dtype) * dt
+        x_new, sig = rk4_step(f, t, c.x, dt)
+        ok = _all_finite(x_new)
+        x_new = jax.tree.map(lambda a, b: jnp.where(ok, a, b), x_new, c.x)
+        status = _update_status(c.status, t, sig, case.kb, ok)
+        return c._replace(k=c.k + 1, x=x_new, status=status), sig
+
+    def sample(c: Carry, i):
+        # first sub-step peeled so that its stage-1 outputs are the sample at t = i·Ts
+        x_i = c.x
+        c, sig = step(c)
+        c = jax.lax.fori_loop(1, config.n_sub, lambda _, cc: step(cc)[0], c)
+        c = c._replace(accum=_accumulate(c.accum, i, sig, config))
+        out = (x_i.plant, sig) if save else None
+        return c, out
+
+    carry0 = Carry(jnp.asarray(0), x0, status0, accum0)
+    carry, outs = jax.lax.scan(sample, carry0, jnp.arange(config.n_samples))
+    # the final instant t = T: outputs and checks without a further step
+    t_end = carry.k.astype(dtype) * dt
+    _, sig_end = f(t_end, carry.x)
+    status = _update_status(carry.status, t_end, sig_end, case.kb, jnp.asarray(True))
+    accum = _accumulate(carry.accum, jnp.asarray(config.n_samples), sig_end, config)
+
+    has_barrier = sig_end.barrier_ratio is not None
+    metrics = Metrics(
+        max_abs_e1=accum.max_abs_e1,
+        ise=accum.ise,
+        itae=accum.itae,
+        max_abs_u=accum.max_abs_u,
+        violated=~jnp.isinf(status.first_violation),
+        first_violation_s=status.first_violation,
+        barrier_breached=~jnp.isinf(status.first_breach) if has_barrier else None,
+        first_breach_s=status.first_breach if has_barrier else None,
+        max_s_over_rho=status.max_ratio if has_barrier else None,
+        finite=status.finite & _all_finite(sig_end),
+    )
+    if not save:
+        return Result(None, metrics)
+    plants, sigs = outs
+    plants = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), plants, carry.x.plant)
+    sigs = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), sigs, sig_end)
+    t = jnp.arange(config.n_samples + 1, dtype=dtype) * config.sample_dt
+    traj = Trajectory(t=t, y=plants.x1, v=plants.x2, x3=plants.x3, signals=sigs)
+    return Result(traj, metrics)
