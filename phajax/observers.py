@@ -19,7 +19,8 @@ auxiliary states z1 = d̂1 − l1·x2 and z2 = d̂2 − l2·ε·x3 (the usual no
 
 whose error obeys d̃1'' = −l1·d̃1 + d̈1: an undamped oscillator at √l1, not eq. (18).
 
-Both use the controller's model coefficients (mismatched b1, b2, b3), never the plant's.
+Both use the controller's model coefficients (mismatched b1, b2, b3), never the plant's. Every
+function takes the observer gains l1, l2 (see :func:`observer_gains`).
 """
 
 from __future__ import annotations
@@ -33,8 +34,8 @@ from .signals import Estimates, Measurement
 
 
 def observer_gains(c: Coefficients, h1, h2):
-    """l1, l2 from eq. (19): ε·h_i·l_i = 1."""
-    return 1.0 / (c.eps * h1), 1.0 / (c.eps * h2)
+    """l1, l2 [1/s] from eq. (19): ε·h_i·l_i = 1. Computed once per run, outside the scan."""
+    return c.beta_e / h1, c.beta_e / h2
 
 
 # --- the derivative reading (default) -----------------------------------------------------------
@@ -45,19 +46,16 @@ class DerivativeState(NamedTuple):
     z2: jnp.ndarray  # d̂2 − l2·ε·x3 [1/s]
 
 
-def _derivative_init(c: Coefficients, h1, h2, meas: Measurement) -> DerivativeState:
-    l1, l2 = observer_gains(c, h1, h2)
+def _derivative_init(c: Coefficients, l1, l2, meas: Measurement) -> DerivativeState:
     # d̂1(0) = d̂2(0) = 0
     return DerivativeState(z1=-l1 * meas.v, z2=-l2 * c.eps * meas.dp)
 
 
-def _derivative_estimates(c: Coefficients, h1, h2, st: DerivativeState, meas: Measurement) -> Estimates:
-    l1, l2 = observer_gains(c, h1, h2)
+def _derivative_estimates(c: Coefficients, l1, l2, st: DerivativeState, meas: Measurement) -> Estimates:
     return Estimates(d1_hat=st.z1 + l1 * meas.v, d2_hat=st.z2 + l2 * c.eps * meas.dp)
 
 
-def _derivative_rhs(c, h1, h2, st: DerivativeState, meas: Measurement, u, est: Estimates):
-    l1, l2 = observer_gains(c, h1, h2)
+def _derivative_rhs(c, l1, l2, st: DerivativeState, meas: Measurement, u, est: Estimates):
     return DerivativeState(
         z1=-l1 * (c.a1 * meas.dp + est.d1_hat),
         z2=-l2 * (c.b1 * u - c.b2 * meas.v - c.b3 * meas.dp + est.d2_hat),
@@ -74,27 +72,26 @@ class PrintedState(NamedTuple):
     d2_hat: jnp.ndarray  # [1/s]
 
 
-def _printed_init(c, h1, h2, meas: Measurement) -> PrintedState:
+def _printed_init(c, l1, l2, meas: Measurement) -> PrintedState:
     zero = jnp.zeros_like(meas.v)
     return PrintedState(x2_hat=meas.v, d1_hat=zero, x3_hat=meas.dp, d2_hat=zero)
 
 
-def _printed_estimates(c, h1, h2, st: PrintedState, meas: Measurement) -> Estimates:
+def _printed_estimates(c, l1, l2, st: PrintedState, meas: Measurement) -> Estimates:
     return Estimates(d1_hat=st.d1_hat, d2_hat=st.d2_hat)
 
 
-def _printed_rhs(c, h1, h2, st: PrintedState, meas: Measurement, u, est: Estimates):
-    l1, l2 = observer_gains(c, h1, h2)
+def _printed_rhs(c, l1, l2, st: PrintedState, meas: Measurement, u, est: Estimates):
     return PrintedState(
         x2_hat=c.a1 * meas.dp + st.d1_hat,
         d1_hat=l1 * (meas.v - st.x2_hat),
-        x3_hat=(c.b1 * u - c.b2 * meas.v - c.b3 * meas.dp + st.d2_hat) / c.eps,
+        x3_hat=(c.b1 * u - c.b2 * meas.v - c.b3 * meas.dp + st.d2_hat) * c.beta_e,
         d2_hat=l2 * c.eps * (meas.dp - st.x3_hat),
     )
 
 
 class Observer(NamedTuple):
-    """A DOB as pure functions of (model coefficients, h1, h2, state, measurement, …)."""
+    """A DOB as pure functions of (model coefficients, l1, l2, state, measurement, …)."""
 
     name: str
     init: Callable

@@ -73,13 +73,39 @@ class ModelParams(NamedTuple):
 
 
 class Coefficients(NamedTuple):
-    """The coefficients of eq. (10) at one position x1."""
+    """The coefficients of eq. (10) at one position x1, with the reciprocals the laws need.
+
+    The reciprocals let the plant, observers and laws multiply where the paper divides: under
+    XLA:CPU every division with several users ends a fusion, and the loop's speed is set by the
+    number of fusions per step (docs/performance.md).
+    """
 
     a1: jnp.ndarray  # A/m [m²/kg]
     eps: jnp.ndarray  # 1/β_e [1/Pa]
     b1: jnp.ndarray  # D·Km·(1/V1 + 1/V2) [1/(s·V)]
     b2: jnp.ndarray  # A·(1/V1 + 1/V2) [1/m]
     b3: jnp.ndarray  # Ct·(1/V1 + 1/V2) [1/(s·Pa)]
+    inv_a1: jnp.ndarray  # 1/a1
+    beta_e: jnp.ndarray  # 1/ε [Pa]
+    inv_b1: jnp.ndarray  # 1/b1
+    inv_b3: jnp.ndarray  # 1/b3
+
+
+class Constants(NamedTuple):
+    """The position-independent parts of the coefficients, computed once per run (outside the scan)."""
+
+    a1: jnp.ndarray
+    inv_a1: jnp.ndarray
+    eps: jnp.ndarray
+    beta_e: jnp.ndarray
+    DKm: jnp.ndarray  # D·Km, times any b1 mismatch
+    inv_DKm: jnp.ndarray
+    A2: jnp.ndarray  # A in b2, times any b2 mismatch
+    Ct: jnp.ndarray  # times any b3 mismatch
+    inv_Ct: jnp.ndarray
+    A: jnp.ndarray  # A in the chamber volumes
+    V01: jnp.ndarray
+    V02: jnp.ndarray
 
 
 def _f(x) -> jnp.ndarray:
@@ -124,20 +150,34 @@ def no_mismatch() -> Mismatch:
     return Mismatch(_f(1.0), _f(1.0), _f(1.0))
 
 
+def constants(p: PlantParams, mismatch: Mismatch | None = None) -> Constants:
+    """Position-independent coefficient parts of ``p``, b1, b2, b3 scaled by ``mismatch`` if given."""
+    f1, f2, f3 = (1.0, 1.0, 1.0) if mismatch is None else mismatch
+    dkm = p.D * p.Km * f1
+    ct = p.Ct * f3
+    return Constants(
+        a1=p.A / p.m, inv_a1=p.m / p.A, eps=1.0 / p.beta_e, beta_e=p.beta_e,
+        DKm=dkm, inv_DKm=1.0 / dkm, A2=p.A * f2, Ct=ct, inv_Ct=1.0 / ct, A=p.A, V01=p.V01, V02=p.V02,
+    )
+
+
+def coefficients_at(k: Constants, x1) -> Coefficients:
+    """a1, ε, b1, b2, b3 (and reciprocals) at position ``x1`` [m]."""
+    v1 = k.V01 + k.A * x1  # chamber volumes [m³]
+    v2 = k.V02 - k.A * x1
+    inv_vol = (v1 + v2) / (v1 * v2)  # 1/V1 + 1/V2 [1/m³]
+    vol = (v1 * v2) / (v1 + v2)  # its reciprocal [m³]
+    return Coefficients(
+        a1=k.a1, eps=k.eps, b1=k.DKm * inv_vol, b2=k.A2 * inv_vol, b3=k.Ct * inv_vol,
+        inv_a1=k.inv_a1, beta_e=k.beta_e, inv_b1=k.inv_DKm * vol, inv_b3=k.inv_Ct * vol,
+    )
+
+
 def coefficients(p: PlantParams, x1) -> Coefficients:
     """a1, ε, b1, b2, b3 of eq. (10) at position ``x1`` [m] for the constants ``p``."""
-    inv_vol = 1.0 / (p.V01 + p.A * x1) + 1.0 / (p.V02 - p.A * x1)
-    return Coefficients(
-        a1=p.A / p.m,
-        eps=1.0 / p.beta_e,
-        b1=p.D * p.Km * inv_vol,
-        b2=p.A * inv_vol,
-        b3=p.Ct * inv_vol,
-    )
+    return coefficients_at(constants(p), x1)
 
 
 def model_coefficients(model: ModelParams, x1) -> Coefficients:
     """The coefficients the controller uses: nominal ones with b1, b2, b3 scaled by the mismatch."""
-    c = coefficients(model.nominal, x1)
-    mm = model.mismatch
-    return c._replace(b1=c.b1 * mm.b1, b2=c.b2 * mm.b2, b3=c.b3 * mm.b3)
+    return coefficients_at(constants(model.nominal, model.mismatch), x1)

@@ -15,7 +15,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from .params import Disturbance, Friction, PlantParams, coefficients
+from .params import Coefficients, Disturbance, Friction, PlantParams, coefficients
 
 
 class PlantState(NamedTuple):
@@ -39,12 +39,16 @@ def mismatched_uncertainty(p: PlantParams, t, x: PlantState) -> jnp.ndarray:
     return (-friction_force(p.friction, x.x2) + disturbance_force(p.disturbance, t, x.x2)) / p.m
 
 
-def rhs(p: PlantParams, t, x: PlantState, u) -> PlantState:
-    """Time derivative of the plant state under input ``u`` [V]."""
-    c = coefficients(p, x.x1)
+def rhs(p: PlantParams, t, x: PlantState, u, c: Coefficients | None = None) -> PlantState:
+    """Time derivative of the plant state under input ``u`` [V].
+
+    ``c`` are the plant's true coefficients at ``x.x1``, computed here if not given.
+    """
+    if c is None:
+        c = coefficients(p, x.x1)
     d1 = mismatched_uncertainty(p, t, x)
     return PlantState(
         x1=x.x2,
         x2=c.a1 * x.x3 + d1,
-        x3=(c.b1 * u - c.b2 * x.x2 - c.b3 * x.x3) / c.eps,
+        x3=(c.b1 * u - c.b2 * x.x2 - c.b3 * x.x3) * c.beta_e,
     )

@@ -18,11 +18,13 @@ from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
+from jax.flatten_util import ravel_pytree
 
 from . import plant as plant_mod
 from .controllers import for_gains
 from .observers import OBSERVERS
-from .params import ModelParams, PlantParams, model_coefficients
+from .observers import observer_gains
+from .params import Constants, ModelParams, PlantParams, coefficients_at, constants
 from .plant import PlantState
 from .references import Reference
 from .signals import Measurement
@@ -115,18 +117,40 @@ class Signals(NamedTuple):
     barrier_ratio: Optional[jnp.ndarray]  # |s|/ρ for SPC, None otherwise
 
 
-def loop_rhs(case: Case, observer, t, x: LoopState):
-    """Time derivative of the closed loop and its output signals at (t, x)."""
+class Prepared(NamedTuple):
+    """What the loop needs that does not change along a run, computed once outside the scan."""
+
+    plant: Constants  # the plant's true coefficient constants
+    model: Constants  # the controller's (mismatched) ones
+    l1: jnp.ndarray  # DOB gains [1/s], eq. (19)
+    l2: jnp.ndarray
+
+
+def prepare(case: Case) -> Prepared:
+    km = constants(case.model.nominal, case.model.mismatch)
+    l1, l2 = observer_gains(coefficients_at(km, 0.0), case.gains.h1, case.gains.h2)
+    return Prepared(constants(case.plant), km, l1, l2)
+
+
+def loop_rhs(case: Case, observer, t, x: LoopState, ref=None, prep: Prepared | None = None):
+    """Time derivative of the closed loop and its output signals at (t, x).
+
+    ``ref`` is the reference sample at ``t`` and ``prep`` the run's constants; the scan passes both
+    precomputed, a caller may leave them to be computed here.
+    """
     law = for_gains(case.gains)
+    if prep is None:
+        prep = prepare(case)
+    if ref is None:
+        ref = case.reference(t)
     p = x.plant
     meas = Measurement(y=p.x1, v=p.x2, dp=p.x3)  # full-state measurement in the core
-    ref = case.reference(t)
-    c = model_coefficients(case.model, meas.y)
+    c = coefficients_at(prep.model, meas.y)
     g = case.gains
-    est = observer.estimates(c, g.h1, g.h2, x.observer, meas)
+    est = observer.estimates(c, prep.l1, prep.l2, x.observer, meas)
     out = law.law(g, c, x.controller, meas, ref, est)
-    dplant = plant_mod.rhs(case.plant, t, p, out.u)
-    dobs = observer.rhs(c, g.h1, g.h2, x.observer, meas, out.u, est)
+    dplant = plant_mod.rhs(case.plant, t, p, out.u, coefficients_at(prep.plant, p.x1))
+    dobs = observer.rhs(c, prep.l1, prep.l2, x.observer, meas, out.u, est)
     sig = Signals(
         yd=ref.yd,
         e1=meas.y - ref.yd,
@@ -144,12 +168,13 @@ def loop_rhs(case: Case, observer, t, x: LoopState):
 
 def initial_state(case: Case, observer) -> LoopState:
     law = for_gains(case.gains)
+    prep = prepare(case)
     p = case.x0
     meas = Measurement(y=p.x1, v=p.x2, dp=p.x3)
-    c = model_coefficients(case.model, meas.y)
+    c = coefficients_at(prep.model, meas.y)
     g = case.gains
-    obs = observer.init(c, g.h1, g.h2, meas)
-    est = observer.estimates(c, g.h1, g.h2, obs, meas)
+    obs = observer.init(c, prep.l1, prep.l2, meas)
+    est = observer.estimates(c, prep.l1, prep.l2, obs, meas)
     ctrl = law.init(g, c, meas, case.reference(jnp.zeros_like(p.x1)), est)
     return LoopState(p, obs, ctrl)
 
@@ -158,12 +183,16 @@ def _axpy(a, dx, x):
     return jax.tree.map(lambda xi, di: xi + a * di, x, dx)
 
 
-def rk4_step(f, t, x, dt):
-    """One classical RK4 step of dx/dt = f(t, x)[0]; also returns the outputs at (t, x)."""
-    k1, sig = f(t, x)
-    k2, _ = f(t + 0.5 * dt, _axpy(0.5 * dt, k1, x))
-    k3, _ = f(t + 0.5 * dt, _axpy(0.5 * dt, k2, x))
-    k4, _ = f(t + dt, _axpy(dt, k3, x))
+def rk4_step(f, t, x, dt, refs):
+    """One classical RK4 step of dx/dt = f(t, x, ref)[0]; also returns the outputs at (t, x).
+
+    ``refs`` are the reference samples at t, t + dt/2 and t + dt.
+    """
+    r0, rh, r1 = refs
+    k1, sig = f(t, x, r0)
+    k2, _ = f(t + 0.5 * dt, _axpy(0.5 * dt, k1, x), rh)
+    k3, _ = f(t + 0.5 * dt, _axpy(0.5 * dt, k2, x), rh)
+    k4, _ = f(t + dt, _axpy(dt, k3, x), r1)
     x_new = jax.tree.map(lambda xi, a, b, c, d: xi + dt / 6.0 * (a + 2.0 * b + 2.0 * c + d), x, k1, k2, k3, k4)
     return x_new, sig
 
@@ -276,33 +305,50 @@ def simulate(case: Case, config: SimConfig = SimConfig(), *, save: bool = True) 
 def _simulate(case: Case, config: SimConfig, *, save: bool) -> Result:
     observer = OBSERVERS[config.observer]
     dt = config.dt
-    f = partial(loop_rhs, case, observer)
-    x0 = initial_state(case, observer)
+    prep = prepare(case)
+    # RK4 runs on the loop state flattened into one vector: XLA then fuses each stage's update
+    # into one multi-output kernel instead of recomputing the stage once per state component
+    x0_tree = initial_state(case, observer)
+    x0, unravel = ravel_pytree(x0_tree)
+
+    def f(t, xv, ref=None):
+        dx, sig = loop_rhs(case, observer, t, unravel(xv), ref, prep)
+        return ravel_pytree(dx)[0], sig
+
     dtype = case.x0.x1.dtype
     inf = jnp.asarray(jnp.inf, dtype)
     zero = jnp.zeros((), dtype)
     status0 = Status(inf, inf, zero, jnp.asarray(True))
     accum0 = Accum(zero, zero, zero, zero)
 
-    def step(c: Carry):
-        t = c.k.astype(dtype) * dt
-        x_new, sig = rk4_step(f, t, c.x, dt)
-        ok = _all_finite(x_new)
-        x_new = jax.tree.map(lambda a, b: jnp.where(ok, a, b), x_new, c.x)
-        status = _update_status(c.status, t, sig, case.kb, ok)
-        return c._replace(k=c.k + 1, x=x_new, status=status), sig
+    n_sub = config.n_sub
 
-    def sample(c: Carry, i):
-        # first sub-step peeled so that its stage-1 outputs are the sample at t = i·Ts
+    def sample(c: Carry, _):
+        i = c.k // n_sub  # the sample index, from the step counter carried in the state
+        # the reference at every RK4 stage time of this sample interval, in one vector evaluation
+        stage_t = (c.k.astype(dtype) + 0.5 * jnp.arange(2 * n_sub + 1, dtype=dtype)) * dt
+        refs = case.reference(stage_t)
+
+        def step(j, x):
+            j = jnp.asarray(j)  # a Python int when jit is disabled
+            pick = lambda m: jax.tree.map(lambda a: jax.lax.dynamic_index_in_dim(a, 2 * j + m, keepdims=False), refs)  # noqa: E731
+            return rk4_step(f, stage_t[0] + j.astype(dtype) * dt, x, dt, (pick(0), pick(1), pick(2)))
+
+        # first sub-step peeled: its stage-1 outputs are the sample at t = i·Ts
         x_i = c.x
-        c, sig = step(c)
-        c = jax.lax.fori_loop(1, config.n_sub, lambda _, cc: step(cc)[0], c)
-        c = c._replace(accum=_accumulate(c.accum, i, sig, config))
-        out = (x_i.plant, sig) if save else None
-        return c, out
+        x, sig = step(jnp.asarray(0), x_i)
+        x = jax.lax.fori_loop(1, n_sub, lambda j, xx: step(j, xx)[0], x)
+        # a non-finite state is rejected: the loop holds the last finite sample and says so
+        ok = _all_finite(x)
+        x = jax.tree.map(lambda a, b: jnp.where(ok, a, b), x, x_i)
+        t_i = c.k.astype(dtype) * dt
+        status = _update_status(c.status, t_i, sig, case.kb, ok)
+        accum = _accumulate(c.accum, i, sig, config)
+        out = (unravel(x_i).plant, sig) if save else None
+        return Carry(c.k + config.n_sub, x, status, accum), out
 
     carry0 = Carry(jnp.asarray(0), x0, status0, accum0)
-    carry, outs = jax.lax.scan(sample, carry0, jnp.arange(config.n_samples))
+    carry, outs = jax.lax.scan(sample, carry0, None, length=config.n_samples)
     # the final instant t = T: outputs and checks without a further step
     t_end = carry.k.astype(dtype) * dt
     _, sig_end = f(t_end, carry.x)
@@ -325,7 +371,7 @@ def _simulate(case: Case, config: SimConfig, *, save: bool) -> Result:
     if not save:
         return Result(None, metrics)
     plants, sigs = outs
-    plants = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), plants, carry.x.plant)
+    plants = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), plants, unravel(carry.x).plant)
     sigs = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), sigs, sig_end)
     t = jnp.arange(config.n_samples + 1, dtype=dtype) * config.sample_dt
     traj = Trajectory(t=t, y=plants.x1, v=plants.x2, x3=plants.x3, signals=sigs)

@@ -19,7 +19,8 @@ def _g(**kw):
 
 def _c(b3):
     one = jnp.asarray(1.0)
-    return Coefficients(a1=one, eps=one, b1=one, b2=one, b3=jnp.asarray(b3))
+    return Coefficients(a1=one, eps=one, b1=one, b2=one, b3=jnp.asarray(b3), inv_a1=one, beta_e=one, inv_b1=one,
+                        inv_b3=1.0 / jnp.asarray(b3))
 
 
 def test_theorem1_hand_computed_case_that_holds():

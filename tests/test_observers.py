@@ -21,20 +21,20 @@ def _run_dob1(form, d1, t_end, x3=2e5):
     """Plant ẋ2 = a1·x3 + d1 with constant x3 and d1, observer of the given form, by Radau."""
     obs = OBSERVERS[form]
     meas0 = Measurement(jnp.asarray(0.0), jnp.asarray(0.0), jnp.asarray(x3))
-    st0 = obs.init(C, H1, H2, meas0)
+    st0 = obs.init(C, L1, L2, meas0)
     leaves0, tree = jax.tree.flatten(st0)
 
     def f(t, z):
         v = z[0]
         st = jax.tree.unflatten(tree, [jnp.asarray(a) for a in z[1:]])
         meas = Measurement(jnp.asarray(0.0), jnp.asarray(v), jnp.asarray(x3))
-        est = obs.estimates(C, H1, H2, st, meas)
-        dst = obs.rhs(C, H1, H2, st, meas, jnp.asarray(0.0), est)
+        est = obs.estimates(C, L1, L2, st, meas)
+        dst = obs.rhs(C, L1, L2, st, meas, jnp.asarray(0.0), est)
         return np.array([float(C.a1) * x3 + d1] + [float(a) for a in jax.tree.leaves(dst)])
 
     def d1_hat(z):
         st = jax.tree.unflatten(tree, [jnp.asarray(a) for a in z[1:]])
-        return float(obs.estimates(C, H1, H2, st, Measurement(0.0, z[0], x3)).d1_hat)
+        return float(obs.estimates(C, L1, L2, st, Measurement(0.0, z[0], x3)).d1_hat)
 
     t = np.linspace(0.0, t_end, 801)
     z0 = np.array([0.0] + [float(a) for a in leaves0])

@@ -45,7 +45,7 @@ def _virtual(g: Gains, c, st: State, meas, ref, est):
     alpha1 = -g.gamma1 * z1 + ref.yd1
     alpha1d_dot = (alpha1 - st.alpha1d) / g.tau1
     z2 = meas.v - st.alpha1d
-    alpha2 = (-g.gamma2 * z2 - z1 - est.d1_hat + alpha1d_dot) / c.a1
+    alpha2 = (-g.gamma2 * z2 - z1 - est.d1_hat + alpha1d_dot) * c.inv_a1
     alpha2d_dot = (alpha2 - st.alpha2d) / g.tau2
     return z1, z2, alpha1, alpha2, alpha1d_dot, alpha2d_dot
 
@@ -64,7 +64,7 @@ def law(g: Gains, c, st: State, meas, ref, est) -> ControlOutput:
     u = (
         c.eps * (-g.gamma3 * z3 - c.a1 * z2 + alpha2d_dot)
         + c.b2 * meas.v + c.b3 * meas.dp - est.d2_hat
-    ) / c.b1
+    ) * c.inv_b1
     parts = dict(z2=z2, z3=z3, alpha1d=st.alpha1d, alpha2d=st.alpha2d)
     return ControlOutput(u=u, parts=parts, barrier_ratio=None,
                          state_dot=State(alpha1d=alpha1d_dot, alpha2d=alpha2d_dot))

@@ -28,11 +28,12 @@ def paper_gains() -> Gains:
 def law(g: Gains, c, state, meas, ref, est) -> ControlOutput:
     e1 = meas.y - ref.yd
     e2 = meas.v - ref.yd1
+    # divisions by a1, b1, b3 written as products with their reciprocals
     bracket = (
-        -g.L1 * e1 - g.L2 * e2 + c.a1 * c.b2 / c.b3 * meas.v + ref.yd2 - est.d1_hat
-        - c.a1 / c.b3 * est.d2_hat
+        -g.L1 * e1 - g.L2 * e2 + c.a1 * c.b2 * c.inv_b3 * meas.v + ref.yd2 - est.d1_hat
+        - c.a1 * c.inv_b3 * est.d2_hat
     )
-    u = c.b3 / (c.a1 * c.b1) * bracket
+    u = c.b3 * c.inv_a1 * c.inv_b1 * bracket
     return ControlOutput(u=u, parts={}, barrier_ratio=None, state_dot=())
 
 

@@ -26,8 +26,8 @@ BARRIER_CLIP = 1e-3  # relative distance from ρ at which the barrier term stops
 class Gains(NamedTuple):
     k1: jnp.ndarray  # slow feedback gain [1/s]
     k2: jnp.ndarray  # fast feedback gain [1/(s·Pa)] (same units as b3)
-    h1: jnp.ndarray  # DOB-1 parameter, l1 = 1/(ε·h1) [s/Pa⁻¹ → l1 in 1/s]
-    h2: jnp.ndarray  # DOB-2 parameter, l2 = 1/(ε·h2)
+    h1: jnp.ndarray  # DOB-1 parameter [Pa·s], l1 = 1/(ε·h1) [1/s]
+    h2: jnp.ndarray  # DOB-2 parameter [Pa·s], l2 = 1/(ε·h2) [1/s]
     rho: jnp.ndarray  # barrier on s [m/s]
     r: jnp.ndarray  # sliding-surface slope [1/s]
 
@@ -49,19 +49,20 @@ def law(g: Gains, c, state, meas, ref, est) -> ControlOutput:
     e2 = meas.v - ref.yd1
     s = g.r * e1 + e2
     robust = barrier_term(s, g.rho, c.a1)
+    # (45); divisions by a1, b1, b3 written as products with their reciprocals
     bracket = (
         -g.k1 * s
-        + c.a1 * c.b2 / c.b3 * meas.v
+        + c.a1 * c.b2 * c.inv_b3 * meas.v
         + ref.yd2
         - est.d1_hat
-        - c.a1 / c.b3 * est.d2_hat
+        - c.a1 * c.inv_b3 * est.d2_hat
         - g.r * e2
         - robust
     )
-    u_s = c.b3 / (c.a1 * c.b1) * bracket
-    lam1 = (c.b1 * u_s - c.b2 * meas.v + est.d2_hat) / c.b3
+    u_s = c.b3 * c.inv_a1 * c.inv_b1 * bracket
+    lam1 = (c.b1 * u_s - c.b2 * meas.v + est.d2_hat) * c.inv_b3  # (32)
     eta1 = meas.dp - lam1
-    u_f = -g.k2 / c.b1 * eta1
+    u_f = -g.k2 * c.inv_b1 * eta1  # (46)
     parts = dict(s=s, u_s=u_s, u_f=u_f, eta1=eta1, lambda1_bar=lam1)
     return ControlOutput(u=u_s + u_f, parts=parts, barrier_ratio=jnp.abs(s) / g.rho, state_dot=())
 
