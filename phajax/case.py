@@ -121,9 +121,9 @@ def parse(raw: dict) -> LoadedCase:
     sp = _section(raw, "plant")
     base = paper_plant()
     vals = {}
-    for key in ("m", "A", "D", "Km", "V01", "V02", "beta_e"):
+    # Ct > 0 too: the laws divide by b3 = Ct·(1/V1 + 1/V2), and a real pump and cylinder leak
+    for key in ("m", "A", "D", "Km", "V01", "V02", "beta_e", "Ct"):
         vals[key] = _positive(f"plant.{key}", sp.get(key, float(getattr(base, key))))
-    vals["Ct"] = _nonneg("plant.Ct", sp.get("Ct", float(base.Ct)))
     fr = sp.get("friction", [float(x) for x in base.friction])
     if not isinstance(fr, list) or len(fr) != 6:
         raise CaseError(f"plant.friction = {fr!r}: must be a list of 6 numbers [γ1, …, γ6]")

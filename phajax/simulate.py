@@ -5,8 +5,13 @@ every stage of a fixed-step classical RK4, and the observer and controller state
 with the plant as one ODE. The outer scan runs over the output samples (every
 ``config.sample_dt``, the paper's T_s = 1 ms); each sample interval holds ``n_sub`` RK4 steps.
 
-Written for one trajectory; batch with ``jax.vmap(simulate, in_axes=(0, None))`` over a batched
-:class:`Case`.
+Written for one trajectory; batch with ``jax.vmap`` over a :class:`Case` whose varying leaves
+carry a leading batch axis (``in_axes`` a Case of 0 / None, so that what is shared stays unbatched).
+
+Speed notes (docs/performance.md): RK4 runs on the loop state flattened into one vector, the
+run's constants and observer gains are computed once outside the scan, the reference is
+evaluated once per sample interval for all its stage times, and the step counter is carried in
+the scan state.
 """
 
 from __future__ import annotations
@@ -22,8 +27,7 @@ from jax.flatten_util import ravel_pytree
 
 from . import plant as plant_mod
 from .controllers import for_gains
-from .observers import OBSERVERS
-from .observers import observer_gains
+from .observers import OBSERVERS, observer_gains
 from .params import Constants, ModelParams, PlantParams, coefficients_at, constants
 from .plant import PlantState
 from .references import Reference
@@ -203,7 +207,8 @@ class Status(NamedTuple):
     first_violation: jnp.ndarray  # first t with |e1| ≥ kb
     first_breach: jnp.ndarray  # first t with |s| ≥ ρ (SPC)
     max_ratio: jnp.ndarray  # max |s|/ρ so far (SPC)
-    finite: jnp.ndarray  # every state so far finite; a non-finite step is rejected and the state held
+    finite: jnp.ndarray  # every state so far finite and in the model's domain (chamber volumes > 0);
+    # a sample interval that ends otherwise is rejected and the state held from then on
 
 
 class Accum(NamedTuple):
@@ -236,7 +241,7 @@ class Metrics(NamedTuple):
     barrier_breached: Optional[jnp.ndarray]  # |s| ≥ ρ at some step (SPC only, else None)
     first_breach_s: Optional[jnp.ndarray]
     max_s_over_rho: Optional[jnp.ndarray]
-    finite: jnp.ndarray
+    finite: jnp.ndarray  # the state stayed finite and in the model's domain; if not, it was held
 
 
 class Trajectory(NamedTuple):
@@ -338,8 +343,10 @@ def _simulate(case: Case, config: SimConfig, *, save: bool) -> Result:
         x_i = c.x
         x, sig = step(jnp.asarray(0), x_i)
         x = jax.lax.fori_loop(1, n_sub, lambda j, xx: step(j, xx)[0], x)
-        # a non-finite state is rejected: the loop holds the last finite sample and says so
-        ok = _all_finite(x)
+        # a state that is non-finite or outside the model's domain (a chamber volume <= 0) is
+        # rejected: the loop holds the last good sample from then on and says so
+        x1 = unravel(x).plant.x1
+        ok = _all_finite(x) & (prep.plant.V01 + prep.plant.A * x1 > 0) & (prep.plant.V02 - prep.plant.A * x1 > 0)
         x = jax.tree.map(lambda a, b: jnp.where(ok, a, b), x, x_i)
         t_i = c.k.astype(dtype) * dt
         status = _update_status(c.status, t_i, sig, case.kb, ok)

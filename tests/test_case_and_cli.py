@@ -37,6 +37,7 @@ def test_the_shipped_case_file_equals_the_built_in_defaults():
         ({"plant": {"friction": [1, 2, 3]}}, "plant.friction"),
         ({"plant": {"friction": [1, 2, 3, 4, 5, -6]}}, "plant.friction[6]"),
         ({"plant": {"Ct": -1e-13}}, "plant.Ct"),
+        ({"plant": {"Ct": 0.0}}, "plant.Ct"),
         ({"model_mismatch": {"b2": 0.0}}, "model_mismatch.b2"),
         ({"reference": {"kind": "square"}}, "reference.kind"),
         ({"reference": {"omega": -1.0}}, "reference.omega"),

@@ -160,6 +160,15 @@ def test_barrier_breach_is_flagged_and_nothing_goes_nan():
     assert float(spc.barrier_term(jnp.asarray(0.99), 1.0, 8e-5)) > 20 * float(spc.barrier_term(jnp.asarray(0.5), 1.0, 8e-5))
 
 
+def test_leaving_the_models_domain_is_flagged():
+    # the printed reading of eq. (16) destabilises BDC: the rod runs past the chamber volumes
+    lc = paper_case("bdc", T=20.0)
+    r = simulate(lc.case, SimConfig(**{**lc.config.__dict__, "observer": "printed"}))
+    assert not bool(r.metrics.finite) and bool(r.metrics.violated)
+    y = np.asarray(r.trajectory.y)
+    assert np.all(np.isfinite(y)) and np.all(4.7e-4 + 6.4e-4 * y > 0) and np.all(5.1e-4 - 6.4e-4 * y > 0)
+
+
 def test_an_unstable_step_is_flagged_not_leaked_as_nan():
     lc = paper_case("spc", T=2.0, window=[0.0, 2.0])
     g = lc.case.gains._replace(h1=jnp.asarray(5.0))  # l1 = 2e8 1/s: RK4 at 0.25 ms cannot hold it
