@@ -11,13 +11,17 @@ Bad input raises :class:`CaseError` with one line naming the key, the value and 
     [constraint]      kb [m]
     [sim]             T, dt, sample_dt [s], window = [t0, t1] [s], observer = "derivative" | "printed"
     [initial]         y [m], v [m/s], dp [Pa]       (plant state at t = 0; default at rest at 0)
+    [uncertainty]     distributions for Monte-Carlo runs (see :mod:`phajax.uncertainty`)
+
+A gains file (what ``phajax tune`` writes) holds a ``[controller]`` table; ``load(case, gains=…)``
+puts it in place of the case's.
 """
 
 from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +54,11 @@ class LoadedCase:
     case: Case
     config: SimConfig
     controller: str
+    raw: dict = field(default_factory=dict, compare=False)  # the validated input, for fingerprints
+
+    @property
+    def uncertainty(self) -> dict:
+        return dict(self.raw.get("uncertainty", {}))
 
 
 SECTIONS = {
@@ -61,6 +70,7 @@ SECTIONS = {
     "constraint": {"kb"},
     "sim": {"T", "dt", "sample_dt", "window", "observer"},
     "initial": {"y", "v", "dp"},
+    "uncertainty": None,  # validated by phajax.uncertainty against the built case
 }
 
 DISTURBANCES = {"paper": paper_disturbance, "none": no_disturbance}
@@ -203,19 +213,50 @@ def parse(raw: dict) -> LoadedCase:
 
     model = ModelParams(nominal=plant, mismatch=mm)
     x0 = PlantState(_a(y0), _a(v0), _a(p0))
-    return LoadedCase(Case(plant, model, reference, gains, _a(kb), x0), config, name)
+    loaded = LoadedCase(Case(plant, model, reference, gains, _a(kb), x0), config, name, raw)
+    if "uncertainty" in raw:
+        from . import uncertainty
+
+        if not isinstance(raw["uncertainty"], dict):
+            raise CaseError(f"[uncertainty] = {raw['uncertainty']!r}: must be a table")
+        uncertainty.parse(raw["uncertainty"], loaded.case)  # validate now, not when a run starts
+    return loaded
 
 
-def load(path: str | Path) -> LoadedCase:
-    """Read and validate a TOML case file."""
+def read_toml(path: str | Path, what: str = "case file") -> dict:
     path = Path(path)
     try:
-        raw = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except FileNotFoundError:
-        raise CaseError(f"case file {str(path)!r}: not found") from None
+        raise CaseError(f"{what} {str(path)!r}: not found") from None
     except tomllib.TOMLDecodeError as err:
-        raise CaseError(f"case file {str(path)!r}: not valid TOML ({err})") from None
+        raise CaseError(f"{what} {str(path)!r}: not valid TOML ({err})") from None
+
+
+def with_gains(raw: dict, gains_raw: dict) -> dict:
+    """The case ``raw`` with its [controller] table replaced by the gains file's."""
+    ctl = gains_raw.get("controller")
+    if not isinstance(ctl, dict) or "kind" not in ctl:
+        raise CaseError("gains file: needs a [controller] table with kind and the gains")
+    extra = set(gains_raw) - {"controller"}
+    if extra:
+        raise CaseError(f"gains file: unknown section [{sorted(extra)[0]}]; a gains file holds [controller] only")
+    return {**raw, "controller": dict(ctl)}
+
+
+def load(path: str | Path, gains: str | Path | None = None) -> LoadedCase:
+    """Read and validate a TOML case file, with the gains of a gains file if given."""
+    raw = read_toml(path)
+    if gains is not None:
+        raw = with_gains(raw, read_toml(gains, "gains file"))
     return parse(raw)
+
+
+def gains_toml(controller: str, gains) -> str:
+    """A gains file for ``gains`` (loadable by simulate, montecarlo and tune)."""
+    lines = ["[controller]", f'kind = "{controller}"']
+    lines += [f"{k} = {float(v)!r}" for k, v in zip(gains._fields, gains)]
+    return "\n".join(lines) + "\n"
 
 
 def paper_case(controller: str = "spc", **sim) -> LoadedCase:

@@ -26,7 +26,9 @@ def _cmd_simulate(args) -> int:
     from .metrics import report, trajectory_arrays
     from .simulate import simulate
 
-    loaded = case_mod.load(args.case)
+    loaded = case_mod.load(args.case, gains=args.gains)
+    if args.sample is not None:
+        return _replay(args, loaded)
     t0 = time.perf_counter()
     res = jax.block_until_ready(simulate(loaded.case, loaded.config))
     wall = time.perf_counter() - t0
@@ -39,6 +41,139 @@ def _cmd_simulate(args) -> int:
           f"ITAE {rep['itae']:.4g} mm*s^2 over {list(loaded.config.window)} s; {flag}; "
           f"{wall:.1f} s (compile included) -> {out}")
     return 0
+
+
+def _replay(args, loaded) -> int:
+    """simulate --sample I: re-run Monte-Carlo sample I alone, bit-identically."""
+    import json
+
+    from . import montecarlo as mc
+    from . import uncertainty as unc
+    from .io import write_json
+
+    if args.samples is None or args.samples <= 0:
+        raise CaseError(f"--samples = {args.samples!r}: give the Monte-Carlo run's N (> 0) with --sample")
+    spec = unc.parse(loaded.uncertainty, loaded.case, require=True)
+    if args.seed is not None:
+        spec = unc.Spec(spec.dists, args.seed, spec.method)
+    chunk = mc.normalise_chunk(args.chunk)
+    out = mc.replay(loaded, spec, args.samples, args.sample, chunk)
+    out["index"] = args.sample
+    write_json(Path(args.out) / "metrics.json", out["metrics"])
+    write_json(Path(args.out) / "sample.json", out)
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+def _positive_int(name, v):
+    if v is None or v <= 0:
+        raise CaseError(f"{name} = {v!r}: must be a whole number > 0")
+    return v
+
+
+def _cmd_montecarlo(args) -> int:
+    import os
+    import shutil
+
+    import jax
+    import numpy as np
+
+    from . import case as case_mod
+    from . import montecarlo as mc
+    from . import plots
+    from . import uncertainty as unc
+    from .io import write_json, write_npz
+    from .progress import Progress
+
+    n = _positive_int("--samples", args.samples)
+    if not 0 < args.beta < 1:
+        raise CaseError(f"--beta = {args.beta!r}: must be in (0, 1)")
+    multi = args.num_processes is not None and args.num_processes > 1
+    if multi:  # before anything touches a JAX backend
+        if args.coordinator is None or args.process_id is None:
+            raise CaseError("--num-processes > 1 needs --coordinator host:port and --process-id")
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+    loaded = case_mod.load(args.case, gains=args.gains)
+    spec = unc.parse(loaded.uncertainty, loaded.case, require=True)
+    if args.seed is not None:
+        if args.seed < 0:
+            raise CaseError(f"--seed = {args.seed!r}: must be >= 0")
+        spec = unc.Spec(spec.dists, args.seed, spec.method)
+    if args.method is not None:
+        spec = unc.Spec(spec.dists, spec.seed, args.method)
+    chunk = mc.normalise_chunk(args.chunk)
+    runner = mc.Runner(loaded, spec, n, chunk, tuple(jax.local_devices()))
+    need = runner.memory_bytes()
+    have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if need > 0.7 * have:
+        raise CaseError(f"--chunk = {args.chunk}: one chunk needs {need / 2**30:.1f} GiB, more than 70 % of "
+                        f"this machine's {have / 2**30:.1f} GiB; use a smaller --chunk")
+    out = Path(args.out)
+    tag = mc.fingerprint(loaded.raw, n, chunk, spec) + f"_p{jax.process_index()}of{jax.process_count()}"
+    chunk_dir = out / "chunks"
+    if not args.resume and chunk_dir.exists():
+        for f in chunk_dir.glob("chunk_*.npz"):
+            f.unlink()
+    ids = [c for c in range(runner.n_chunks) if c % jax.process_count() == jax.process_index()]
+    total = sum(runner.indices(c).size for c in ids)
+    bar = Progress(total, label=f"montecarlo {loaded.controller}", unit="samples")
+    bar.update(0)
+    res = mc.run(runner, chunk_dir, tag, ids, on_progress=bar.update)
+    bar.close()
+    if multi:
+        from jax.experimental import multihost_utils
+
+        sizes = multihost_utils.process_allgather(np.array([res["index"].size]))
+        width = int(np.max(sizes))
+        gathered = {}
+        for k, v in res.items():
+            pad = np.concatenate([v, np.zeros(width - v.size, dtype=v.dtype)])
+            allv = multihost_utils.process_allgather(pad)
+            gathered[k] = np.concatenate([allv[p][: int(sizes[p][0])] for p in range(len(sizes))])
+        order = np.argsort(gathered["index"], kind="stable")
+        res = {k: v[order] for k, v in gathered.items()}
+        if jax.process_index() != 0:
+            return 0
+    kb_mm = float(loaded.case.kb) * 1e3
+    summary = mc.summarize(res, spec, kb_mm, beta=args.beta)
+    summary.update({"controller": loaded.controller, "chunk_per_device": chunk,
+                    "devices_per_process": len(jax.local_devices()), "processes": jax.process_count()})
+    ranked = mc.influence(res)
+    summary["influence_spearman_peak"] = dict(ranked)
+    write_npz(out / "samples.npz", res)
+    write_json(out / "summary.json", summary)
+    plots.mc_histograms(res, kb_mm, out)
+    plots.mc_violation_map(res, ranked, kb_mm, out)
+    _envelope(loaded, spec, n, res, out, args.envelope)
+    shutil.rmtree(chunk_dir, ignore_errors=True)
+    print(f"{loaded.controller}: {n} samples, {summary['violations']} violations "
+          f"(p = {summary['violation_probability']:.4g}, {summary['confidence']:.0%} CI "
+          f"[{summary['ci_low']:.3g}, {summary['ci_high']:.3g}]"
+          + (f", scenario bound {summary['scenario_bound']:.3g} at beta {args.beta:g}" if summary["scenario_bound"] is not None else "")
+          + f"); peak |e1| p99 {summary['peak_mm']['p99']:.4f} mm, max {summary['peak_mm']['max']:.4f} mm -> {out}")
+    return 0
+
+
+def _envelope(loaded, spec, n, res, out, k):
+    """e1(t) for the first k samples and the 4 worst, for the envelope plot."""
+    import jax
+    import numpy as np
+
+    from . import plots
+    from . import uncertainty as unc
+    from .simulate import simulate
+
+    if k <= 0:
+        return
+    worst = np.argsort(-res["peak_mm"], kind="stable")[:4]
+    idx = np.unique(np.concatenate([res["index"][: min(k, n)], res["index"][worst]]))
+    batch = unc.apply(loaded.case, unc.draw(spec, idx, n))
+    cfg = loaded.config
+    f = jax.jit(jax.vmap(lambda c: simulate(c, cfg).trajectory.signals.e1, in_axes=(batch.in_axes,)))
+    e1 = np.asarray(f(batch.case))
+    t = np.arange(e1.shape[1]) * cfg.sample_dt
+    plots.mc_envelope(t, e1, float(loaded.case.kb), out, f"{idx.size} samples (the first {min(k, n)} and the 4 worst)")
 
 
 def _cmd_reproduce(args) -> int:
@@ -82,7 +217,27 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("simulate", help="run one case; writes metrics.json and trajectory.npz")
     s.add_argument("case", help="TOML case file")
     s.add_argument("--out", required=True, help="output folder")
+    s.add_argument("--gains", default=None, help="gains file replacing the case's [controller] table")
+    s.add_argument("--sample", type=int, default=None, help="replay Monte-Carlo sample I of the case's [uncertainty]")
+    s.add_argument("--samples", type=int, default=None, help="with --sample: the Monte-Carlo run's N")
+    s.add_argument("--seed", type=int, default=None, help="with --sample: the run's --seed, if it gave one")
+    s.add_argument("--chunk", type=int, default=256, help="with --sample: the run's --chunk (default 256)")
     s.set_defaults(func=_cmd_simulate)
+    m = sub.add_parser("montecarlo", help="robustness over the case's [uncertainty]: samples.npz, summary.json, plots")
+    m.add_argument("case")
+    m.add_argument("--samples", type=int, required=True, help="number of sampled plants N")
+    m.add_argument("--out", required=True)
+    m.add_argument("--seed", type=int, default=None, help="overrides [uncertainty] seed")
+    m.add_argument("--method", choices=["random", "lhs"], default=None, help="overrides [uncertainty] method")
+    m.add_argument("--chunk", type=int, default=256, help="samples per device per call (rounded up to a multiple of 8)")
+    m.add_argument("--gains", default=None, help="gains file replacing the case's [controller] table")
+    m.add_argument("--beta", type=float, default=1e-3, help="confidence parameter of the scenario bound")
+    m.add_argument("--resume", action="store_true", help="continue from the chunks an interrupted run finished")
+    m.add_argument("--envelope", type=int, default=64, help="samples simulated again for the e1 envelope plot")
+    m.add_argument("--coordinator", default=None, help="multi-host: coordinator host:port (jax.distributed)")
+    m.add_argument("--num-processes", type=int, default=None)
+    m.add_argument("--process-id", type=int, default=None)
+    m.set_defaults(func=_cmd_montecarlo)
     r = sub.add_parser("reproduce", help="reproduce the paper: paper-sim (section 5.1)")
     r.add_argument("what", choices=["paper-sim"])
     r.add_argument("--out", default="out/paper-sim", help="output folder (default out/paper-sim)")

@@ -8,6 +8,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 
 from .controllers.spc import Gains as SPCGains
 from .params import Coefficients
@@ -44,7 +45,7 @@ def a_eta(g: SPCGains, c: Coefficients):
     return jnp.diag(jnp.stack([-(g.k2 + c.b3), -1.0 / g.h1, -1.0 / g.h2]))
 
 
-B_ETA = jnp.array([[0.0, 0.0, 1.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+B_ETA = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])  # numpy: no JAX backend at import
 
 
 def lyapunov(a, q):

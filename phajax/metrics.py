@@ -41,12 +41,13 @@ def report(m: Metrics) -> dict:
         "first_breach_s": None if m.first_breach_s is None else _time_or_none(m.first_breach_s),
         "max_s_over_rho": None if m.max_s_over_rho is None else float(m.max_s_over_rho),
         "max_abs_u": float(m.max_abs_u),
+        "peak_mm": float(m.peak_abs_e1) * M_TO_MM,
         "finite": bool(m.finite),
     }
     return out
 
 
-UNITS = {"max_mm": "mm", "ise_mm2s": "mm^2*s", "itae": "mm*s^2 (= the paper's 'm*s' at Ts = 1 ms)",
+UNITS = {"max_mm": "mm", "peak_mm": "mm (max |e1| over the whole run)", "ise_mm2s": "mm^2*s", "itae": "mm*s^2 (= the paper's 'm*s' at Ts = 1 ms)",
          "first_violation_s": "s", "first_breach_s": "s", "max_abs_u": "V"}
 
 

@@ -218,6 +218,7 @@ class Accum(NamedTuple):
     ise: jnp.ndarray  # Σ e1²·Ts [m²·s]
     itae: jnp.ndarray  # Σ |e1|·(i·Ts)·Ts, i counted from the window start [m·s²]
     max_abs_u: jnp.ndarray  # over the whole run [V]
+    peak_abs_e1: jnp.ndarray  # max |e1| over the whole run [m]
 
 
 class Carry(NamedTuple):
@@ -236,7 +237,8 @@ class Metrics(NamedTuple):
     ise: jnp.ndarray  # ISE, eq. (81) [m²·s]
     itae: jnp.ndarray  # ITAE, eq. (82) read as Σ|e1|·(i·Ts)·Ts [m·s²]
     max_abs_u: jnp.ndarray  # [V]
-    violated: jnp.ndarray  # |e1| ≥ kb at some step
+    peak_abs_e1: jnp.ndarray  # max |e1| over the whole run [m] (MAX is over the window only)
+    violated: jnp.ndarray  # |e1| ≥ kb at some sample
     first_violation_s: jnp.ndarray  # +inf if never
     barrier_breached: Optional[jnp.ndarray]  # |s| ≥ ρ at some step (SPC only, else None)
     first_breach_s: Optional[jnp.ndarray]
@@ -286,6 +288,7 @@ def _accumulate(acc: Accum, i, sig: Signals, config: SimConfig) -> Accum:
         ise=acc.ise + jnp.where(w, sig.e1**2 * ts, 0.0),
         itae=acc.itae + jnp.where(w, ae * (i - i0).astype(ae.dtype) * ts * ts, 0.0),
         max_abs_u=jnp.maximum(acc.max_abs_u, jnp.abs(sig.u)),
+        peak_abs_e1=jnp.maximum(acc.peak_abs_e1, ae),
     )
 
 
@@ -324,7 +327,7 @@ def _simulate(case: Case, config: SimConfig, *, save: bool) -> Result:
     inf = jnp.asarray(jnp.inf, dtype)
     zero = jnp.zeros((), dtype)
     status0 = Status(inf, inf, zero, jnp.asarray(True))
-    accum0 = Accum(zero, zero, zero, zero)
+    accum0 = Accum(zero, zero, zero, zero, zero)
 
     n_sub = config.n_sub
 
@@ -368,6 +371,7 @@ def _simulate(case: Case, config: SimConfig, *, save: bool) -> Result:
         ise=accum.ise,
         itae=accum.itae,
         max_abs_u=accum.max_abs_u,
+        peak_abs_e1=accum.peak_abs_e1,
         violated=~jnp.isinf(status.first_violation),
         first_violation_s=status.first_violation,
         barrier_breached=~jnp.isinf(status.first_breach) if has_barrier else None,

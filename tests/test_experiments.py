@@ -31,3 +31,14 @@ def test_convergence_study_short(tmp_path):
     for name, r in res.items():
         errs = [x["vs_radau_max_abs_diff_mm"] for x in r["runs"]]
         assert errs[-1] < 1e-3 * r["radau"]["max_abs_e1_mm"]
+
+
+def test_robustness_study_short(tmp_path):
+    from experiments import robustness
+
+    rows = robustness.run(tmp_path, samples=16, T=0.3, chunk=8)
+    assert set(rows) == {"spc", "rnc", "bdc"}
+    for name, s in rows.items():
+        assert s["samples"] == 16 and (tmp_path / name / "samples.npz").exists()
+        assert (tmp_path / name / "violation_map.png").exists()
+    assert "| SPC |" in (tmp_path / "robustness.md").read_text()

@@ -1,0 +1,242 @@
+"""Monte-Carlo robustness: thousands of uncertain plants through one vectorised, sharded computation.
+
+The single-trajectory :func:`phajax.simulate.simulate` is vmapped over the batched plant
+parameters and the batch is sharded over a 1-D mesh of the local devices. Samples run in chunks
+of ``chunk`` samples *per device*, so memory stays flat as N grows and every device always runs
+the same compiled program on the same shape: the numbers do not depend on the device count (or
+on how many processes share the work). Only per-sample metrics are kept.
+
+A chunk's results are written as soon as it finishes (``DIR/chunks/``, atomically), so an
+interrupted run can be resumed from the last finished chunk.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import jax
+import numpy as np
+from jax.sharding import AxisType, NamedSharding, PartitionSpec
+
+from . import uncertainty as unc
+from .case import CaseError, LoadedCase
+from .simulate import simulate
+
+LANE = 8  # chunks are a multiple of this, so no sample falls in a vector loop's remainder
+
+
+def metric_arrays(m) -> dict:
+    """Per-sample metrics as numpy arrays, named and scaled as in metrics.json (None fields dropped).
+
+    ``first_violation_s`` and ``first_breach_s`` are +inf for a sample where it never happened.
+    """
+    out = {
+        "max_mm": np.asarray(m.max_abs_e1) * 1e3,
+        "ise_mm2s": np.asarray(m.ise) * 1e6,
+        "itae": np.asarray(m.itae) * 1e3,
+        "peak_mm": np.asarray(m.peak_abs_e1) * 1e3,
+        "max_abs_u": np.asarray(m.max_abs_u),
+        "violated": np.asarray(m.violated),
+        "first_violation_s": np.asarray(m.first_violation_s),
+        "finite": np.asarray(m.finite),
+    }
+    if m.barrier_breached is not None:
+        out["barrier_breached"] = np.asarray(m.barrier_breached)
+        out["first_breach_s"] = np.asarray(m.first_breach_s)
+        out["max_s_over_rho"] = np.asarray(m.max_s_over_rho)
+    return out
+
+
+def normalise_chunk(chunk: int) -> int:
+    """A chunk rounded up to a multiple of LANE (documented automatic fix)."""
+    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk <= 0:
+        raise CaseError(f"--chunk = {chunk!r}: must be a whole number > 0")
+    return LANE * math.ceil(chunk / LANE)
+
+
+@dataclass
+class Runner:
+    """The compiled chunk function for one case, spec and device set."""
+
+    loaded: LoadedCase
+    spec: unc.Spec
+    n: int
+    chunk: int  # per device
+    devices: tuple
+
+    def __post_init__(self):
+        ndev = len(self.devices)
+        self.per_call = self.chunk * ndev
+        self.n_chunks = math.ceil(self.n / self.per_call)
+        self.mesh = jax.make_mesh((ndev,), ("sample",), axis_types=(AxisType.Auto,), devices=self.devices)
+        probe = unc.apply(self.loaded.case, unc.draw(self.spec, np.arange(LANE), self.n))
+        self.in_axes = probe.in_axes
+        cfg = self.loaded.config
+        # the single-device program, vmapped over one device's (chunk,) slice
+        self.fn = jax.jit(jax.vmap(lambda c: simulate(c, cfg, save=False).metrics, in_axes=(self.in_axes,)))
+        specs = jax.tree.map(lambda ax: PartitionSpec("sample") if ax == 0 else PartitionSpec(), self.in_axes,
+                             is_leaf=lambda x: x is None)
+        self.shardings = jax.tree.map(lambda sp: NamedSharding(self.mesh, sp), specs,
+                                      is_leaf=lambda x: isinstance(x, PartitionSpec))
+        self._probe = jax.tree.map(
+            lambda leaf, ax: jax.ShapeDtypeStruct((self.chunk,) if ax == 0 else (), leaf.dtype),
+            probe.case, self.in_axes, is_leaf=lambda x: x is None)
+
+    def compiled(self):
+        """The per-device program, compiled for one chunk (used for the memory check)."""
+        return self.fn.lower(self._probe).compile()
+
+    def memory_bytes(self) -> int:
+        """Bytes one call needs (XLA's own accounting of the compiled chunk program)."""
+        ma = self.compiled().memory_analysis()
+        if ma is None:
+            return 0
+        one = ma.temp_size_in_bytes + ma.argument_size_in_bytes + ma.output_size_in_bytes
+        return int(one * len(self.devices))
+
+    def evaluate(self, case):
+        """Metrics of a batched case of ``per_call`` samples, laid over the devices' 1-D mesh.
+
+        The batch is one global array sharded over the mesh (jax.sharding); each device then runs
+        the same single-device program on its own shard. Dispatch is asynchronous, so the devices
+        work at once. (Letting XLA partition one program over the mesh was measured to change
+        results in the 12th digit with the device count; this way they cannot change.)
+        """
+        global_case = jax.device_put(case, self.shardings)
+        outs = []
+        for d in range(len(self.devices)):
+            shard = jax.tree.map(lambda a: a.addressable_shards[d].data, global_case)
+            outs.append(self.fn(shard))
+        return jax.tree.map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *outs)
+
+    def indices(self, c: int) -> np.ndarray:
+        return np.arange(c * self.per_call, min((c + 1) * self.per_call, self.n))
+
+    def run_chunk(self, c: int):
+        """Sample indices, parameter values and metrics of chunk ``c``."""
+        idx = self.indices(c)
+        padded = np.concatenate([idx, np.full(self.per_call - idx.size, idx[-1])])
+        values = unc.draw(self.spec, padded, self.n)
+        batch = unc.apply(self.loaded.case, values)
+        m = self.evaluate(batch.case)
+        arrays = {k: v[: idx.size] for k, v in metric_arrays(m).items()}
+        return idx, {k: v[: idx.size] for k, v in values.items()}, arrays
+
+
+def replay(loaded: LoadedCase, spec: unc.Spec, n: int, index: int, chunk: int) -> dict:
+    """Sample ``index`` re-run alone, bit-identical to the Monte-Carlo run with the same chunk size.
+
+    It runs in a chunk of the Monte-Carlo run's per-device shape on one device, padded with
+    copies of itself, so the compiled program and the sample's arithmetic are the same.
+    """
+    if not 0 <= index < n:
+        raise CaseError(f"--sample = {index!r}: must be in 0 … {n - 1} for --samples {n}")
+    r = Runner(loaded, spec, n, chunk, (jax.local_devices()[0],))
+    values = unc.draw(spec, np.full(r.per_call, index), n)
+    batch = unc.apply(loaded.case, values)
+    m = r.evaluate(batch.case)
+    metrics = {k: v[0].item() for k, v in metric_arrays(m).items()}
+    metrics = {k: (None if isinstance(v, float) and math.isinf(v) else v) for k, v in metrics.items()}  # never
+    return {"params": {k: float(v[0]) for k, v in values.items()}, "metrics": metrics}
+
+
+def fingerprint(loaded_raw: dict, n: int, chunk: int, spec: unc.Spec) -> str:
+    """A hash of what determines the samples: case, N, chunk and uncertainty."""
+    blob = json.dumps({"case": loaded_raw, "n": n, "chunk": chunk, "seed": spec.seed, "method": spec.method,
+                       "dists": [(k, list(d)) for k, d in spec.dists]}, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def run(runner: Runner, chunk_dir: Path | None = None, tag: str = "", chunk_ids=None,
+        on_progress: Callable[[int], None] | None = None) -> dict:
+    """Run (or resume) the chunks ``chunk_ids``; returns {index, params…, metrics…} as numpy arrays.
+
+    With ``chunk_dir``, each finished chunk is saved there as ``chunk_{c:06d}_{tag}.npz`` and a
+    chunk already saved is loaded instead of recomputed.
+    """
+    from .io import write_npz
+
+    ids = list(range(runner.n_chunks) if chunk_ids is None else chunk_ids)
+    parts = []
+    done = 0
+    for c in ids:
+        path = None if chunk_dir is None else Path(chunk_dir) / f"chunk_{c:06d}_{tag}.npz"
+        if path is not None and path.exists():
+            with np.load(path) as z:
+                part = {k: z[k] for k in z.files}
+        else:
+            idx, values, metrics = runner.run_chunk(c)
+            part = {"index": idx, **{f"param:{k}": v for k, v in values.items()}, **metrics}
+            if path is not None:
+                write_npz(path, part)
+        parts.append(part)
+        done += len(part["index"])
+        if on_progress is not None:
+            on_progress(done)
+    if not parts:
+        return {}
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def describe_dist(d: unc.Dist) -> dict:
+    if d.kind == "uniform":
+        return {"dist": "uniform", "low": d.a, "high": d.b}
+    if d.kind == "normal":
+        return {"dist": "normal", "mean": d.a, "sd": d.b, "truncated_at_sd": unc.TRUNCATE_SD}
+    if d.kind == "lognormal":
+        return {"dist": "lognormal", "median": math.exp(d.a), "sd_of_ln": d.b, "truncated_at_sd": unc.TRUNCATE_SD}
+    return {"dist": "fixed", "value": d.a}
+
+
+NUMERIC = ("max_mm", "ise_mm2s", "itae", "peak_mm", "max_abs_u", "max_s_over_rho")
+
+
+def summarize(res: dict, spec: unc.Spec, kb_mm: float, *, beta: float = 1e-3, confidence: float = 0.95,
+              n_worst: int = 5) -> dict:
+    """summary.json: violation probability with its exact interval, the scenario bound, metric summaries."""
+    from .stats import clopper_pearson, describe, scenario_bound
+
+    n = int(res["index"].size)
+    failed = res["violated"].astype(bool) | ~res["finite"].astype(bool)
+    k = int(failed.sum())
+    lo, hi = clopper_pearson(k, n, confidence)
+    out = {
+        "samples": n, "violations": k, "violation_probability": k / n, "ci_low": lo, "ci_high": hi,
+        "confidence": confidence, "scenario_bound": scenario_bound(n, beta) if k == 0 else None, "beta": beta,
+        "nonfinite": int((~res["finite"].astype(bool)).sum()),
+        "kb_mm": kb_mm, "seed": spec.seed, "method": spec.method,
+        "uncertainty": {key: describe_dist(d) for key, d in spec.dists},
+    }
+    if "barrier_breached" in res:
+        out["barrier_breaches"] = int(res["barrier_breached"].astype(bool).sum())
+    for name in NUMERIC:
+        if name in res:
+            out[name] = describe(res[name])
+    order = np.argsort(-res["peak_mm"], kind="stable")[:n_worst]
+    params = [k_[6:] for k_ in res if k_.startswith("param:")]
+    out["worst"] = [{"index": int(res["index"][i]), "peak_mm": float(res["peak_mm"][i]),
+                     "max_mm": float(res["max_mm"][i]), "violated": bool(failed[i]),
+                     "params": {p: float(res["param:" + p][i]) for p in params}} for i in order]
+    return out
+
+
+def influence(res: dict) -> list:
+    """Uncertain parameters ranked by |Spearman rank correlation| with peak |e1|."""
+    def rank(x):
+        r = np.empty(x.size)
+        r[np.argsort(x, kind="stable")] = np.arange(x.size)
+        return r
+
+    y = rank(res["peak_mm"])
+    out = []
+    for k in res:
+        if k.startswith("param:"):
+            x = res[k]
+            rho = 0.0 if np.ptp(x) == 0 else float(np.corrcoef(rank(x), y)[0, 1])
+            out.append((k[6:], rho))
+    return sorted(out, key=lambda kv: -abs(kv[1]))

@@ -1,0 +1,68 @@
+"""Plots for reports (matplotlib, Agg). Inputs in SI or in the report's mm, as each says."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .io import save_figure  # noqa: E402
+
+
+def mc_histograms(res: dict, kb_mm: float, out: Path) -> list:
+    paths = []
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.hist(res["peak_mm"], bins=50, alpha=0.7, label="peak |e1| over the run")
+    ax.hist(res["max_mm"], bins=50, alpha=0.7, label="MAX over the window")
+    ax.axvline(kb_mm, color="r", ls="--", label=f"kb = {kb_mm:g} mm")
+    ax.set(xlabel="[mm]", ylabel="samples", title="Tracking error across sampled plants")
+    ax.legend()
+    paths.append(save_figure(fig, out / "hist_max.png"))
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.hist(res["ise_mm2s"], bins=50)
+    ax.set(xlabel="ISE [mm²·s]", ylabel="samples", title="ISE over the window across sampled plants")
+    paths.append(save_figure(fig, out / "hist_ise.png"))
+    plt.close(fig)
+    return paths
+
+
+def mc_envelope(t: np.ndarray, e1: np.ndarray, kb_m: float, out: Path, label: str) -> Path:
+    """e1 (samples × time, in m) → min/max envelope and 5–95 % band against ±kb."""
+    mm = 1e3
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    ax.fill_between(t, e1.min(0) * mm, e1.max(0) * mm, color="C0", alpha=0.25, label="min–max")
+    ax.fill_between(t, np.percentile(e1, 5, axis=0) * mm, np.percentile(e1, 95, axis=0) * mm, color="C0",
+                    alpha=0.5, label="5–95 %")
+    for s in (1, -1):
+        ax.axhline(s * kb_m * mm, color="r", ls="--", lw=1)
+    ax.set(xlabel="t [s]", ylabel="e1 [mm]", title=f"Envelope of e1 over {label}")
+    ax.legend(loc="upper right")
+    p = save_figure(fig, out / "envelope.png")
+    plt.close(fig)
+    return p
+
+
+def mc_violation_map(res: dict, ranked: list, kb_mm: float, out: Path) -> Path | None:
+    if len(ranked) < 1:
+        return None
+    names = [ranked[0][0], ranked[1][0] if len(ranked) > 1 else None]
+    x = res["param:" + names[0]]
+    y = res["param:" + names[1]] if names[1] else res["peak_mm"]
+    bad = res["violated"].astype(bool) | ~res["finite"].astype(bool)
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    sc = ax.scatter(x[~bad], y[~bad], c=res["peak_mm"][~bad] / kb_mm, s=6, cmap="viridis", vmin=0, vmax=1)
+    if bad.any():
+        ax.scatter(x[bad], y[bad], marker="x", color="r", s=20, label=f"violations ({int(bad.sum())})")
+        ax.legend(loc="upper right")
+    fig.colorbar(sc, label="peak |e1| / kb")
+    ax.set(xlabel=f"{names[0]} (rank corr. {ranked[0][1]:+.2f})",
+           ylabel=(f"{names[1]} (rank corr. {ranked[1][1]:+.2f})" if names[1] else "peak |e1| [mm]"),
+           title="Violation map over the two most influential parameters")
+    p = save_figure(fig, out / "violation_map.png")
+    plt.close(fig)
+    return p
