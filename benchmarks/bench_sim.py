@@ -135,7 +135,10 @@ def main():
                              "threads": int(__import__("numba").get_num_threads())},
             "jax_over_numba_throughput": nbt / bt,
             "ise_max_rel_diff_vs_numba": float(np.max(np.abs(np.asarray(m_s.ise) - out[:, 1]) / np.abs(out[:, 1]))),
-            "sharded_equals_one_device": bool(np.array_equal(np.asarray(m.ise), np.asarray(m_s.ise))),
+            # one device runs shape (n,), each of the sharded ones (n/devices,): XLA's code for the two
+            # shapes may round differently (phajax.montecarlo fixes the per-device shape instead)
+            "sharded_vs_one_device_max_rel_diff": float(np.max(np.abs(np.asarray(m.ise) - np.asarray(m_s.ise))
+                                                             / np.abs(np.asarray(m.ise)))),
         })
         print(json.dumps(res["batches"][-1]), flush=True)
     print(json.dumps(res, indent=2))

@@ -55,11 +55,19 @@ def mc_violation_map(res: dict, ranked: list, kb_mm: float, out: Path) -> Path |
     y = res["param:" + names[1]] if names[1] else res["peak_mm"]
     bad = res["violated"].astype(bool) | ~res["finite"].astype(bool)
     fig, ax = plt.subplots(figsize=(6, 4.5))
-    sc = ax.scatter(x[~bad], y[~bad], c=res["peak_mm"][~bad] / kb_mm, s=6, cmap="viridis", vmin=0, vmax=1)
+    ratio = res["peak_mm"] / kb_mm
+    sc = ax.scatter(x[~bad], y[~bad], c=ratio[~bad], s=6, cmap="viridis", vmin=0,
+                    vmax=max(float(ratio[~bad].max()) if (~bad).any() else 1.0, 1e-12))
+    if "barrier_breached" in res:
+        br = res["barrier_breached"].astype(bool) & ~bad
+        if br.any():
+            ax.scatter(x[br], y[br], s=14, facecolors="none", edgecolors="C1", lw=0.6,
+                       label=f"barrier |s| >= rho breached ({int(br.sum())})")
     if bad.any():
         ax.scatter(x[bad], y[bad], marker="x", color="r", s=20, label=f"violations ({int(bad.sum())})")
-        ax.legend(loc="upper right")
-    fig.colorbar(sc, label="peak |e1| / kb")
+    if bad.any() or ("barrier_breached" in res and res["barrier_breached"].any()):
+        ax.legend(loc="upper right", fontsize=8)
+    fig.colorbar(sc, label="peak |e1| / kb (a violation is >= 1)")
     ax.set(xlabel=f"{names[0]} (rank corr. {ranked[0][1]:+.2f})",
            ylabel=(f"{names[1]} (rank corr. {ranked[1][1]:+.2f})" if names[1] else "peak |e1| [mm]"),
            title="Violation map over the two most influential parameters")

@@ -247,3 +247,15 @@ def test_two_processes_on_localhost_give_the_same_summary(tmp_path):
     za, zb = np.load(single / "samples.npz"), np.load(multi / "samples.npz")
     for k in za.files:
         assert np.array_equal(za[k], zb[k]), k
+
+
+def test_the_shipped_uncertain_case_matches_the_robustness_study():
+    from experiments.robustness import UNCERTAINTY
+    from phajax.case import load
+
+    lc = load(ROOT / "experiments" / "cases" / "paper_sim_uncertain.toml")
+    a = unc.parse(lc.uncertainty, lc.case)
+    b = unc.parse(UNCERTAINTY, lc.case)
+    assert a.seed == b.seed and len(a.dists) == len(b.dists)
+    for (ka, da), (kb_, db) in zip(a.dists, b.dists):
+        assert ka == kb_ and np.allclose(da[1:], db[1:], rtol=1e-12)
