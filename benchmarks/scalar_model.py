@@ -134,24 +134,3 @@ def initial_state(p, kind, y0=0.0, v0=0.0, dp0=0.0):
         x[6] = (-g[1] * (v0 - al1) - (y0 - yd) - 0.0) / a1h
     return x
 
-
-def rk4(x, p, kind, dt, n_steps, t0=0.0):
-    """Classical RK4 from t0 for n_steps; returns the final state (a new array)."""
-    n = x.shape[0]
-    k1, k2, k3, k4, xt = (np.empty(n) for _ in range(5))
-    x = x.copy()
-    for i in range(n_steps):
-        t = t0 + i * dt
-        rhs(t, x, p, kind, k1)
-        for j in range(n):
-            xt[j] = x[j] + 0.5 * dt * k1[j]
-        rhs(t + 0.5 * dt, xt, p, kind, k2)
-        for j in range(n):
-            xt[j] = x[j] + 0.5 * dt * k2[j]
-        rhs(t + 0.5 * dt, xt, p, kind, k3)
-        for j in range(n):
-            xt[j] = x[j] + dt * k3[j]
-        rhs(t + dt, xt, p, kind, k4)
-        for j in range(n):
-            x[j] += dt / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
-    return x
