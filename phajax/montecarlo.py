@@ -193,7 +193,8 @@ def describe_dist(d: unc.Dist) -> dict:
     return {"dist": "fixed", "value": d.a}
 
 
-NUMERIC = ("max_mm", "ise_mm2s", "itae", "peak_mm", "max_abs_u", "max_s_over_rho")
+NUMERIC = ("max_mm", "ise_mm2s", "itae", "peak_mm", "max_abs_u", "max_s_over_rho", "first_violation_s",
+           "first_breach_s")  # times: over the samples where it happened (null if none)
 
 
 def summarize(res: dict, spec: unc.Spec, kb_mm: float, *, beta: float = 1e-3, confidence: float = 0.95,
