@@ -71,6 +71,7 @@ SECTIONS = {
     "sim": {"T", "dt", "sample_dt", "window", "observer"},
     "initial": {"y", "v", "dp"},
     "uncertainty": None,  # validated by phajax.uncertainty against the built case
+    "tuning": None,  # read and validated by the tuning package (phajax itself does not use it)
 }
 
 DISTURBANCES = {"paper": paper_disturbance, "none": no_disturbance}

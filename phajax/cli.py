@@ -176,6 +176,122 @@ def _envelope(loaded, spec, n, res, out, k):
     plots.mc_envelope(t, e1, float(loaded.case.kb), out, f"{idx.size} samples (the first {min(k, n)} and the 4 worst)")
 
 
+def _default_case() -> Path:
+    import experiments
+
+    return Path(experiments.__file__).parent / "cases" / "paper_sim_uncertain.toml"
+
+
+def _cmd_tune(args) -> int:
+    import jax
+    import numpy as np
+
+    from . import case as case_mod
+    from .io import write_json, write_text
+    from .progress import Progress
+
+    from tuning import config as tcfg
+    from tuning.optimize import tune
+
+    raw = case_mod.read_toml(args.case or _default_case())
+    if args.gains:
+        raw = case_mod.with_gains(raw, case_mod.read_toml(args.gains, "gains file"))
+    if args.controller is not None:
+        ctl = dict(raw.get("controller", {}))
+        if ctl.get("kind", "spc") != args.controller:
+            ctl = {"kind": args.controller}  # that law's paper preset as the start
+        raw = {**raw, "controller": ctl}
+    if args.steps is not None and args.steps <= 0:
+        raise CaseError(f"--steps = {args.steps!r}: the budget must be a whole number > 0")
+    if args.samples is not None and args.samples <= 0:
+        raise CaseError(f"--samples = {args.samples!r}: must be a whole number > 0")
+    loaded = case_mod.parse(raw)
+    param, obj, settings = tcfg.parse(raw.get("tuning"), loaded.controller, steps=args.steps, samples=args.samples)
+    param.from_gains(loaded.case.gains, loaded.case.kb, 0.0)  # starting gains valid, before anything is written
+    out = Path(args.out)
+    bar = Progress(settings.steps, label=f"tune {loaded.controller}", unit="steps")
+    bar.update(0)
+    res = tune(loaded, param, obj, settings, out, resume=args.resume,
+               progress=lambda k, c, con, g: bar.update(k, f"cost {c:.4g} constraint {con:.3g} |grad| {g:.3g}"))
+    bar.close()
+    train, val = res["train"], res["val"]
+    g0 = param.to_gains(res["theta0"], train.kb, train.e1_0)
+    g1 = param.to_gains(res["best_theta"], train.kb, train.e1_0)
+    write_text(out / "gains.toml", case_mod.gains_toml(loaded.controller, g1))
+    write_json(out / "history.json", {"controller": loaded.controller, "best_step": res["best_step"],
+                                       "best_val_cost": res["best_val"], "scale": res["scale"],
+                                       "history": res["history"]})
+    rows = _before_after(loaded, val, res["theta0"], res["best_theta"])
+    write_json(out / "before_after.json", rows)
+    _tune_plots(loaded, res, g0, g1, out)
+    ckpt = out / "checkpoint.npz"
+    if ckpt.exists():
+        ckpt.unlink()
+    print(f"{'':24s} {'start':>14s} {'tuned':>14s}")
+    for k in ("val_cost", "val_ise_mm2s_mean", "val_peak_mm_max", "val_max_s_over_rho_max", "val_breached",
+              "nominal_max_mm", "nominal_ise_mm2s"):
+        a, b = rows["start"].get(k), rows["tuned"].get(k)
+        if a is not None:
+            print(f"{k:24s} {a:14.5g} {b:14.5g}")
+    print("tuned gains:", ", ".join(f"{k}={float(v):.4g}" for k, v in zip(g1._fields, g1)), f"-> {out}")
+    return 0
+
+
+def _before_after(loaded, val, theta0, theta1) -> dict:
+    import jax.numpy as jnp
+
+    from tuning.objective import breached
+    from .metrics import report
+    from .simulate import simulate
+
+    out = {}
+    for name, th in (("start", theta0), ("tuned", theta1)):
+        vc, (vt, vm) = val.cost(th)
+        g = val.param.to_gains(th, val.kb, val.e1_0)
+        nom = report(simulate(loaded.case.__class__(**{**loaded.case.__dict__, "gains": g}), loaded.config,
+                              save=False).metrics)
+        row = {"val_cost": float(vc), "val_ise_mm2s_mean": float(jnp.mean(vt["ise"])),
+               "val_peak_mm_max": float(jnp.max(vm.peak_abs_e1)) * 1e3, "val_breached": int(jnp.sum(breached(vm))),
+               "nominal_max_mm": nom["max_mm"], "nominal_ise_mm2s": nom["ise_mm2s"],
+               "gains": {k: float(v) for k, v in zip(g._fields, g)}}
+        if vm.max_s_over_rho is not None:
+            row["val_max_s_over_rho_max"] = float(jnp.max(vm.max_s_over_rho))
+        out[name] = row
+    return out
+
+
+def _tune_plots(loaded, res, g0, g1, out):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from .io import save_figure
+    from .simulate import simulate
+
+    h = [e for e in res["history"] if "cost" in e]
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot([e["step"] for e in h], [e["cost"] for e in h], "o-", ms=3, label="training cost")
+    v = [e for e in res["history"] if "val_cost" in e]
+    ax.plot([e["step"] for e in v], [e["val_cost"] for e in v], "s--", ms=4, label="validation cost")
+    ax.set(xlabel="step", ylabel="cost (relative to the start)", yscale="log", title="Tuning")
+    ax.legend()
+    save_figure(fig, out / "cost.png")
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    kb = float(loaded.case.kb) * 1e3
+    for g, lab, col in ((g0, "start", "C0"), (g1, "tuned", "C3")):
+        tr = simulate(loaded.case.__class__(**{**loaded.case.__dict__, "gains": g}), loaded.config).trajectory
+        ax.plot(np.asarray(tr.t), np.asarray(tr.signals.e1) * 1e3, color=col, lw=1, label=lab)
+    for sgn in (1, -1):
+        ax.axhline(sgn * kb, color="k", ls="--", lw=1)
+    ax.set(xlabel="t [s]", ylabel="e1 [mm]", title="Nominal plant: tracking error before and after tuning")
+    ax.legend(loc="upper right")
+    save_figure(fig, out / "errors_before_after.png")
+    plt.close(fig)
+
+
 def _cmd_reproduce(args) -> int:
     if args.what == "paper-sim":
         from experiments import paper_simulation
@@ -243,6 +359,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="out/paper-sim", help="output folder (default out/paper-sim)")
     r.add_argument("--T", type=float, default=None, help="horizon [s] (default 20; shorter for a smoke run)")
     r.set_defaults(func=_cmd_reproduce)
+    t = sub.add_parser("tune", help="tune a controller's gains by gradient descent (default: SPC, paper case)")
+    t.add_argument("case", nargs="?", default=None, help="TOML case (default: the built-in paper case with uncertainty)")
+    t.add_argument("--controller", choices=["spc", "rnc", "bdc"], default=None)
+    t.add_argument("--out", default="out/tune")
+    t.add_argument("--steps", type=int, default=None, help="optimiser steps (default [tuning] steps, 30)")
+    t.add_argument("--samples", type=int, default=None, help="training plants (default [tuning] samples, 4)")
+    t.add_argument("--gains", default=None, help="start from the gains in this file")
+    t.add_argument("--resume", action="store_true", help="continue an interrupted run from its checkpoint")
+    t.set_defaults(func=_cmd_tune)
     c = sub.add_parser("conditions", help="Lemma 1, condition (38) and Theorem 1 for an SPC case")
     c.add_argument("case")
     c.set_defaults(func=_cmd_conditions)

@@ -14,6 +14,7 @@ class Progress:
         self.t0 = time.perf_counter()
         self.done = 0
         self._last = ""
+        self._done_prev = 0
 
     def update(self, done: int, extra: str = ""):
         self.done = done
@@ -27,8 +28,9 @@ class Progress:
         if self.enabled:
             self.stream.write("\r" + line.ljust(len(self._last)))
             self.stream.flush()
-        elif done == self.total or done == 0:
-            self.stream.write(line + "\n")
+        elif done == self.total or done == 0 or int(10 * done / self.total) > int(10 * self._done_prev / self.total):
+            self.stream.write(line + "\n")  # not a terminal: a line at every tenth
+        self._done_prev = done
         self._last = line
 
     def close(self):

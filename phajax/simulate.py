@@ -33,6 +33,7 @@ from .plant import PlantState
 from .references import Reference
 from .signals import Measurement
 
+SMOOTH_P = 16  # exponent of the p-norms used as smooth maxima (for tuning): ||x||_p >= max|x|
 DEFAULT_DT = 2.5e-4  # [s]; chosen by the convergence study in docs/convergence.md
 
 
@@ -59,7 +60,9 @@ class SimConfig:
 
     T: horizon [s]; dt: RK4 step [s]; sample_dt: output and metric sampling period [s], a whole
     multiple of dt; window: (t0, t1) [s] over which MAX, ISE and ITAE are taken, samples with
-    t0 < t ≤ t1; observer: ``"derivative"`` (default) or ``"printed"`` reading of eq. (16).
+    t0 < t ≤ t1; observer: ``"derivative"`` (default) or ``"printed"`` reading of eq. (16);
+    checkpoint: samples per rematerialised segment for reverse-mode gradients (0: none; see
+    :func:`checkpoint_segment` for a √N choice).
     """
 
     T: float = 20.0
@@ -67,6 +70,7 @@ class SimConfig:
     sample_dt: float = 1e-3
     window: tuple = (16.0, 20.0)
     observer: str = "derivative"
+    checkpoint: int = 0  # samples per jax.checkpoint segment for reverse-mode gradients (0: off)
 
     def __post_init__(self):
         for key in ("T", "dt", "sample_dt"):
@@ -82,6 +86,9 @@ class SimConfig:
         t0, t1 = self.window
         if not (0.0 <= t0 < t1 <= self.T * (1 + 1e-12)):
             raise ValueError(f"sim.window = {list(self.window)!r} must satisfy 0 <= t0 < t1 <= T = {self.T!r}")
+        if not (isinstance(self.checkpoint, int) and self.checkpoint >= 0
+                and (self.checkpoint == 0 or self.n_samples % self.checkpoint == 0)):
+            raise ValueError(f"sim.checkpoint = {self.checkpoint!r} must be 0 or divide the {self.n_samples} samples")
         if self.observer not in OBSERVERS:
             raise ValueError(f"sim.observer = {self.observer!r} is not known; allowed: {', '.join(OBSERVERS)}")
 
@@ -96,6 +103,15 @@ class SimConfig:
     @property
     def window_samples(self) -> tuple[int, int]:
         return round(self.window[0] / self.sample_dt), round(self.window[1] / self.sample_dt)
+
+
+def checkpoint_segment(n_samples: int) -> int:
+    """The divisor of ``n_samples`` nearest √n_samples: segments × samples per segment ≈ minimal memory."""
+    best = 1
+    for d in range(1, n_samples + 1):
+        if n_samples % d == 0 and abs(d - math.sqrt(n_samples)) < abs(best - math.sqrt(n_samples)):
+            best = d
+    return best
 
 
 class LoopState(NamedTuple):
@@ -219,6 +235,22 @@ class Accum(NamedTuple):
     itae: jnp.ndarray  # Σ |e1|·(i·Ts)·Ts, i counted from the window start [m·s²]
     max_abs_u: jnp.ndarray  # over the whole run [V]
     peak_abs_e1: jnp.ndarray  # max |e1| over the whole run [m]
+    effort: jnp.ndarray  # Σ u²·Ts over the window [V²·s]
+    pn_e1: tuple  # streaming p-norm of |e1|/kb over the run: (running max, Σ (x/max)^p)
+    pn_s: tuple  # the same for |s|/ρ (zeros for a law without a barrier)
+
+
+def _pnorm_update(state, x):
+    """Streaming ||x||_p: carry the running max m and Σ (x_i/m)^p, so nothing overflows."""
+    m, acc = state
+    m_new = jnp.maximum(m, x)
+    safe = jnp.where(m_new > 0, m_new, 1.0)
+    return m_new, acc * (m / safe) ** SMOOTH_P + (x / safe) ** SMOOTH_P
+
+
+def _pnorm(state):
+    m, acc = state
+    return m * jnp.where(acc > 0, acc, 1.0) ** (1.0 / SMOOTH_P)
 
 
 class Carry(NamedTuple):
@@ -238,6 +270,9 @@ class Metrics(NamedTuple):
     itae: jnp.ndarray  # ITAE, eq. (82) read as Σ|e1|·(i·Ts)·Ts [m·s²]
     max_abs_u: jnp.ndarray  # [V]
     peak_abs_e1: jnp.ndarray  # max |e1| over the whole run [m] (MAX is over the window only)
+    effort: jnp.ndarray  # Σ u²·Ts over the window [V²·s]
+    soft_e1_ratio: jnp.ndarray  # ||e1/kb||_p over the run's samples, p = SMOOTH_P (>= max |e1|/kb)
+    soft_s_ratio: Optional[jnp.ndarray]  # ||s/ρ||_p (SPC only)
     violated: jnp.ndarray  # |e1| ≥ kb at some sample
     first_violation_s: jnp.ndarray  # +inf if never
     barrier_breached: Optional[jnp.ndarray]  # |s| ≥ ρ at some step (SPC only, else None)
@@ -278,17 +313,21 @@ def _update_status(st: Status, t, sig: Signals, kb, ok) -> Status:
     return Status(first_violation, first_breach, max_ratio, st.finite & ok)
 
 
-def _accumulate(acc: Accum, i, sig: Signals, config: SimConfig) -> Accum:
+def _accumulate(acc: Accum, i, sig: Signals, config: SimConfig, kb) -> Accum:
     i0, i1 = config.window_samples
     ts = config.sample_dt
     w = (i > i0) & (i <= i1)
     ae = jnp.abs(sig.e1)
+    ratio_s = jnp.zeros_like(ae) if sig.barrier_ratio is None else sig.barrier_ratio
     return Accum(
         max_abs_e1=jnp.where(w, jnp.maximum(acc.max_abs_e1, ae), acc.max_abs_e1),
         ise=acc.ise + jnp.where(w, sig.e1**2 * ts, 0.0),
         itae=acc.itae + jnp.where(w, ae * (i - i0).astype(ae.dtype) * ts * ts, 0.0),
         max_abs_u=jnp.maximum(acc.max_abs_u, jnp.abs(sig.u)),
         peak_abs_e1=jnp.maximum(acc.peak_abs_e1, ae),
+        effort=acc.effort + jnp.where(w, sig.u**2 * ts, 0.0),
+        pn_e1=_pnorm_update(acc.pn_e1, ae / kb),
+        pn_s=_pnorm_update(acc.pn_s, ratio_s),
     )
 
 
@@ -327,7 +366,7 @@ def _simulate(case: Case, config: SimConfig, *, save: bool) -> Result:
     inf = jnp.asarray(jnp.inf, dtype)
     zero = jnp.zeros((), dtype)
     status0 = Status(inf, inf, zero, jnp.asarray(True))
-    accum0 = Accum(zero, zero, zero, zero, zero)
+    accum0 = Accum(zero, zero, zero, zero, zero, zero, (zero, zero), (zero, zero))
 
     n_sub = config.n_sub
 
@@ -353,17 +392,25 @@ def _simulate(case: Case, config: SimConfig, *, save: bool) -> Result:
         x = jax.tree.map(lambda a, b: jnp.where(ok, a, b), x, x_i)
         t_i = c.k.astype(dtype) * dt
         status = _update_status(c.status, t_i, sig, case.kb, ok)
-        accum = _accumulate(c.accum, i, sig, config)
+        accum = _accumulate(c.accum, i, sig, config, case.kb)
         out = (unravel(x_i).plant, sig) if save else None
         return Carry(c.k + config.n_sub, x, status, accum), out
 
     carry0 = Carry(jnp.asarray(0), x0, status0, accum0)
-    carry, outs = jax.lax.scan(sample, carry0, None, length=config.n_samples)
+    k = config.checkpoint
+    if k:
+        # reverse-mode memory ~ (segments + samples per segment) instead of samples: each
+        # segment's inner scan is recomputed in the backward pass (jax.checkpoint)
+        segment = jax.checkpoint(lambda c, _: jax.lax.scan(sample, c, None, length=k))
+        carry, outs = jax.lax.scan(segment, carry0, None, length=config.n_samples // k)
+        outs = jax.tree.map(lambda a: a.reshape((config.n_samples,) + a.shape[2:]), outs)
+    else:
+        carry, outs = jax.lax.scan(sample, carry0, None, length=config.n_samples)
     # the final instant t = T: outputs and checks without a further step
     t_end = carry.k.astype(dtype) * dt
     _, sig_end = f(t_end, carry.x)
     status = _update_status(carry.status, t_end, sig_end, case.kb, jnp.asarray(True))
-    accum = _accumulate(carry.accum, jnp.asarray(config.n_samples), sig_end, config)
+    accum = _accumulate(carry.accum, jnp.asarray(config.n_samples), sig_end, config, case.kb)
 
     has_barrier = sig_end.barrier_ratio is not None
     metrics = Metrics(
@@ -372,6 +419,9 @@ def _simulate(case: Case, config: SimConfig, *, save: bool) -> Result:
         itae=accum.itae,
         max_abs_u=accum.max_abs_u,
         peak_abs_e1=accum.peak_abs_e1,
+        effort=accum.effort,
+        soft_e1_ratio=_pnorm(accum.pn_e1),
+        soft_s_ratio=_pnorm(accum.pn_s) if has_barrier else None,
         violated=~jnp.isinf(status.first_violation),
         first_violation_s=status.first_violation,
         barrier_breached=~jnp.isinf(status.first_breach) if has_barrier else None,

@@ -1,0 +1,169 @@
+"""Tuning: parameterisation, objective, gradients against finite differences, the loop, resume, CLI."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from phajax.case import CaseError, load, parse
+from phajax.cli import main
+from phajax.conditions import condition_38
+from tuning import config as tcfg
+from tuning.objective import Objective
+from tuning.optimize import Problem, Settings, tune
+from tuning.parameterisation import Parameterisation
+
+SHORT = {"sim": {"T": 0.2, "window": [0.0, 0.2]},
+         "uncertainty": {"seed": 5, "m": {"dist": "uniform", "low": 6.4, "high": 9.6},
+                         "beta_e": {"dist": "uniform", "low": 0.7e9, "high": 1.3e9}}}
+
+
+@pytest.mark.parametrize("controller", ["spc", "rnc", "bdc"])
+def test_parameterisation_round_trips_and_keeps_38(controller):
+    lc = parse({"controller": {"kind": controller}})
+    p = Parameterisation(controller)
+    th = p.from_gains(lc.case.gains, lc.case.kb, 0.0)
+    g = p.to_gains(th, lc.case.kb, 0.0)
+    for a, b in zip(g, lc.case.gains):
+        np.testing.assert_allclose(float(a), float(b), rtol=1e-5)  # rho: sigma clipped at 1 - 1e-6
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        gg = p.to_gains(th + jnp.asarray(rng.normal(scale=5.0, size=th.shape)), lc.case.kb, 0.0)
+        assert all(float(v) > 0 for v in gg)
+        if controller == "spc":
+            assert bool(condition_38(gg, lc.case.kb, 0.0))
+
+
+def test_box_bounds_hold_for_any_theta():
+    p = Parameterisation("spc", {"k1": (1e3, 1e7)})
+    for x in (-1e3, -3.0, 0.0, 4.0, 1e3):
+        k1 = float(p.to_gains(jnp.full(6, x), 1.2e-3, 0.0).k1)
+        assert 1e3 <= k1 <= 1e7
+
+
+def _problem(grad):
+    lc = parse({**SHORT, "controller": {"kind": "spc"}})
+    pr = Problem(lc, Parameterisation("spc"), Objective(), 2, 0, grad)
+    th = Parameterisation("spc").from_gains(lc.case.gains, lc.case.kb, 0.0)
+    pr.set_scale(th)
+    return pr, th
+
+
+@pytest.mark.parametrize("grad", ["rev", "fwd"])
+def test_gradient_agrees_with_central_finite_differences(grad):
+    pr, th = _problem(grad)
+    (val, _), g = pr.value_and_grad(th)
+    g = np.asarray(g)
+    f = lambda x: float(pr.cost(x)[0])  # noqa: E731
+    for i in range(th.size):
+        h = 1e-4
+        e = jnp.zeros_like(th).at[i].set(h)
+        fd = (f(th + e) - f(th - e)) / (2 * h)
+        assert abs(g[i] - fd) <= 1e-4 * max(1e-3, abs(fd)), (i, g[i], fd)
+    assert np.all(np.isfinite(g)) and np.linalg.norm(g) > 0
+
+
+def test_rev_and_fwd_gradients_agree():
+    (pr1, th1), (pr2, th2) = _problem("rev"), _problem("fwd")
+    (_, _), g1 = pr1.value_and_grad(th1)
+    (_, _), g2 = pr2.value_and_grad(th2)
+    np.testing.assert_allclose(np.asarray(g1), np.asarray(g2), rtol=1e-8, atol=1e-12)
+
+
+def test_a_breached_candidate_gets_a_finite_cost_and_gradient():
+    lc = parse({**SHORT, "controller": {"kind": "spc"}, "initial": {"v": 0.01}})
+    p = Parameterisation("spc")
+    pr = Problem(lc, p, Objective(), 2, 0, "rev")
+    th = p.from_gains(lc.case.gains._replace(rho=jnp.asarray(0.005)), lc.case.kb, 0.0)  # s(0) = 2 rho
+    pr.set_scale(th)
+    (val, (t, m)), g = pr.value_and_grad(th)
+    assert bool(jnp.all(m.barrier_breached))
+    assert np.isfinite(float(val)) and float(jnp.mean(t["constraint"])) > 0
+    assert np.all(np.isfinite(np.asarray(g))) and np.linalg.norm(np.asarray(g)) > 0
+
+
+def test_tuner_lowers_the_cost_and_never_accepts_a_breach(tmp_path):
+    lc = parse({**SHORT, "controller": {"kind": "spc"}})
+    s = Settings(steps=4, samples=2, val_samples=2, val_every=2, lr=0.1)
+    r = tune(lc, Parameterisation("spc"), Objective(), s, tmp_path)
+    h = [e for e in r["history"] if "cost" in e]
+    assert h[-1]["cost"] < h[0]["cost"]
+    assert r["best_val"] < r["history"][0]["val_cost"]
+    pr = r["train"]
+    _, (_, m) = pr.cost(r["best_theta"])
+    assert not bool(jnp.any(m.barrier_breached)) and not bool(jnp.any(m.violated))
+
+
+def test_resume_after_a_kill_ends_in_the_same_gains(tmp_path, monkeypatch):
+    lc = parse({**SHORT, "controller": {"kind": "spc"}})
+    s = Settings(steps=4, samples=2, val_samples=2, val_every=2, lr=0.1)
+    full = tune(lc, Parameterisation("spc"), Objective(), s, tmp_path / "a")
+    calls = {"n": 0}
+
+    def killer(step, *a):
+        calls["n"] += 1
+        if step == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        tune(lc, Parameterisation("spc"), Objective(), s, tmp_path / "b", progress=killer)
+    assert (tmp_path / "b" / "checkpoint.npz").exists()
+    resumed = tune(lc, Parameterisation("spc"), Objective(), s, tmp_path / "b", resume=True)
+    np.testing.assert_array_equal(np.asarray(full["best_theta"]), np.asarray(resumed["best_theta"]))
+    assert [e.get("cost") for e in full["history"]] == [e.get("cost") for e in resumed["history"]]
+
+
+@pytest.mark.parametrize("table, key", [
+    ({"ise": -1.0}, "tuning.ise"),
+    ({"wobble": 1.0}, "tuning.wobble"),
+    ({"steps": 0}, "tuning.steps"),
+    ({"aggregate": "median"}, "tuning.aggregate"),
+    ({"ise": 0.0, "smooth_max": 0.0}, "tuning"),
+    ({"bounds": {"k9": [1, 2]}}, "tuning.bounds.k9"),
+    ({"bounds": {"k1": [5, 2]}}, "tuning.bounds.k1"),
+])
+def test_bad_tuning_input_names_the_key(table, key):
+    with pytest.raises(CaseError) as err:
+        tcfg.parse(table, "spc")
+    assert key in str(err.value)
+
+
+def test_cli_tune_short_writes_gains_that_simulate_loads(tmp_path):
+    case = tmp_path / "c.toml"
+    case.write_text("""
+[sim]
+T = 0.2
+window = [0.0, 0.2]
+[uncertainty]
+seed = 5
+m = { dist = "uniform", low = 6.4, high = 9.6 }
+[tuning]
+steps = 2
+samples = 2
+val_samples = 2
+val_every = 1
+""")
+    out = tmp_path / "t"
+    assert main(["tune", str(case), "--out", str(out)]) == 0
+    for f in ("gains.toml", "history.json", "cost.png", "errors_before_after.png", "before_after.json"):
+        assert (out / f).stat().st_size > 0
+    assert not (out / "checkpoint.npz").exists()
+    hist = json.loads((out / "history.json").read_text())["history"]
+    assert {"cost", "terms", "gains", "grad_norm", "breached_candidates"} <= set(hist[1])
+    assert main(["simulate", str(case), "--gains", str(out / "gains.toml"), "--out", str(tmp_path / "s")]) == 0
+    lc = load(case, gains=out / "gains.toml")
+    assert lc.controller == "spc" and float(lc.case.gains.k1) != 1e5
+
+
+def test_cli_tune_bad_input_exits_2_and_writes_nothing(tmp_path):
+    case = tmp_path / "c.toml"
+    case.write_text("[controller]\nrho = 0.07\n")
+    out = tmp_path / "t"
+    assert main(["tune", str(case), "--out", str(out)]) == 2
+    assert main(["tune", "--steps", "0", "--out", str(out)]) == 2
+    bad = tmp_path / "b.toml"
+    bad.write_text("[tuning]\nise = -1.0\n")
+    assert main(["tune", str(bad), "--out", str(out)]) == 2
+    assert not out.exists()

@@ -1,0 +1,55 @@
+"""The case file's ``[tuning]`` section.
+
+    [tuning]
+    ise = 1.0            # objective weights (relative: each term is divided by its starting value)
+    itae = 0.0
+    smooth_max = 0.5
+    effort = 0.0
+    constraint = 10.0    # absolute weight on the margin penalty
+    margin = 0.8         # keep ||e1/kb||_p and ||s/rho||_p below this
+    aggregate = "mean"   # "mean" | "cvar" | "smooth_worst" over the plants
+    alpha = 0.9          # CVaR level
+    steps = 30           # optimiser steps (the budget)
+    samples = 4          # training plants (from [uncertainty]; the nominal plant without it)
+    val_samples = 8      # validation plants (seed + 1)
+    lr = 0.05            # Adam learning rate (cosine decay to 10 %)
+    grad = "rev"         # "rev" (checkpointed reverse mode) or "fwd"
+    bounds = { k1 = [1e3, 1e7] }   # optional box bounds per gain
+"""
+
+from __future__ import annotations
+
+from phajax.case import CaseError
+
+from .objective import TERMS, Objective
+from .optimize import Settings
+from .parameterisation import Parameterisation
+
+KEYS = set(TERMS) | {"margin", "aggregate", "alpha", "steps", "samples", "val_samples", "lr", "grad", "bounds",
+                     "val_every", "patience"}
+
+
+def parse(raw: dict | None, controller: str, *, steps=None, samples=None):
+    raw = dict(raw or {})
+    for k in raw:
+        if k not in KEYS:
+            raise CaseError(f"tuning.{k}: unknown key; allowed: {', '.join(sorted(KEYS))}")
+    weights = {k: raw[k] for k in TERMS if k in raw}
+    if not weights:
+        weights = None
+    kw = {k: raw[k] for k in ("margin", "aggregate", "alpha") if k in raw}
+    obj = Objective(**({"weights": {**{"ise": 1.0, "smooth_max": 0.5, "constraint": 10.0}, **weights}}
+                       if weights else {}), **kw)
+    sk = {k: raw[k] for k in ("steps", "samples", "val_samples", "lr", "grad", "val_every", "patience") if k in raw}
+    if steps is not None:
+        sk["steps"] = steps
+    if samples is not None:
+        sk["samples"] = samples
+    settings = Settings(**sk)
+    bounds = raw.get("bounds", {})
+    if not isinstance(bounds, dict):
+        raise CaseError(f"tuning.bounds = {bounds!r}: must be a table of gain = [low, high]")
+    for k, b in bounds.items():
+        if not (isinstance(b, list) and len(b) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in b)):
+            raise CaseError(f"tuning.bounds.{k} = {b!r}: must be [low, high]")
+    return Parameterisation(controller, {k: (float(b[0]), float(b[1])) for k, b in bounds.items()}), obj, settings

@@ -1,0 +1,216 @@
+"""Gradient-based gain tuning with optax through the differentiable closed loop.
+
+One run:
+
+* a **training batch** of plants drawn from the case's ``[uncertainty]`` (indices 0…S−1 of its
+  seed) and a **validation batch** (indices 0…V−1 of seed + 1), both fixed for the whole run
+  (common random numbers: every iterate is judged on the same plants); without ``[uncertainty]``
+  both are the nominal plant;
+* Adam with gradient clipping and a cosine learning-rate decay (optax), on θ of
+  :mod:`tuning.parameterisation`;
+* every candidate step is checked on the training batch: if any plant leaves kb, breaches the
+  barrier or goes non-finite, the step is halved (up to ``max_halvings`` times) and otherwise
+  rejected, so an accepted iterate never breaches on the training batch (if the *start* breaches,
+  a candidate is accepted when it lowers the constraint term);
+* validation every ``val_every`` steps; the result is the validated iterate with the fewest
+  validation plants breaching, then the lowest validation cost; early stop after ``patience``
+  validations without improvement;
+* the whole state is checkpointed atomically after every step, so ``resume`` continues a killed
+  run and ends with the same gains as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from phajax import uncertainty as unc
+from phajax.case import CaseError, LoadedCase
+from phajax.io import write_json, write_npz
+from phajax.simulate import SimConfig, checkpoint_segment, simulate
+
+from .objective import Objective, aggregate, breached, per_plant_cost, terms
+from .parameterisation import Parameterisation
+
+
+@dataclass(frozen=True)
+class Settings:
+    steps: int = 30
+    samples: int = 4
+    val_samples: int = 8
+    lr: float = 0.05
+    clip: float = 1.0
+    val_every: int = 5
+    patience: int = 4
+    max_halvings: int = 5
+    grad: str = "rev"  # "rev" (checkpointed reverse mode) or "fwd" (forward mode, jacfwd)
+
+    def __post_init__(self):
+        for k in ("steps", "samples", "val_samples", "val_every", "patience"):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+                raise CaseError(f"tuning.{k} = {v!r}: must be a whole number > 0")
+        if not self.lr > 0:
+            raise CaseError(f"tuning.lr = {self.lr!r}: must be > 0")
+        if self.grad not in ("rev", "fwd"):
+            raise CaseError(f"tuning.grad = {self.grad!r}: must be 'rev' or 'fwd'")
+
+
+def _batch(loaded: LoadedCase, n: int, seed_offset: int):
+    if not loaded.uncertainty or not (set(loaded.uncertainty) - {"seed", "method"}):
+        one = jax.tree.map(lambda x: jnp.asarray(x)[None], loaded.case)
+        return one, jax.tree.map(lambda _: 0, loaded.case), 1
+    spec = unc.parse(loaded.uncertainty, loaded.case)
+    spec = unc.Spec(spec.dists, spec.seed + seed_offset, "random")
+    b = unc.apply(loaded.case, unc.draw(spec, np.arange(n), n))
+    return b.case, b.in_axes, n
+
+
+class Problem:
+    """The differentiable cost of θ on a fixed batch of plants."""
+
+    def __init__(self, loaded: LoadedCase, param: Parameterisation, obj: Objective, n: int, seed_offset: int,
+                 grad: str = "rev"):
+        self.loaded, self.param, self.obj = loaded, param, obj
+        cfg = loaded.config
+        self.config = SimConfig(**{**cfg.__dict__, "checkpoint": checkpoint_segment(cfg.n_samples) if grad == "rev" else 0})
+        self.batch, self.axes, self.n = _batch(loaded, n, seed_offset)
+        c = loaded.case
+        self.kb = c.kb
+        self.e1_0 = c.x0.x1 - c.reference(jnp.asarray(0.0)).yd
+        self.scale = None
+
+        def metrics(theta):
+            gains = param.to_gains(theta, self.kb, self.e1_0)
+            case = self.batch.__class__(**{**self.batch.__dict__, "gains": gains})
+            axes = self.axes.__class__(**{**self.axes.__dict__, "gains": jax.tree.map(lambda _: None, gains)})
+            return jax.vmap(lambda cc: simulate(cc, self.config, save=False).metrics, in_axes=(axes,))(case)
+
+        def cost(theta, scale):
+            m = metrics(theta)
+            t = terms(m, obj.margin)
+            return aggregate(per_plant_cost(t, obj, scale), obj), (t, m)
+
+        self._metrics = jax.jit(metrics)
+        self._cost = jax.jit(cost)
+        if grad == "rev":
+            self._vg = jax.jit(jax.value_and_grad(cost, has_aux=True))
+        else:
+            def vg(theta, scale):
+                val, aux = cost(theta, scale)
+                g = jax.jacfwd(lambda th: cost(th, scale)[0])(theta)
+                return (val, aux), g
+            self._vg = jax.jit(vg)
+
+    def set_scale(self, theta):
+        _, (t, _) = self._cost(theta, {k: 1.0 for k in ("ise", "itae", "smooth_max", "effort")})
+        self.scale = {k: float(jnp.maximum(jnp.mean(t[k]), 1e-30)) for k in ("ise", "itae", "smooth_max", "effort")}
+        return self.scale
+
+    def value_and_grad(self, theta):
+        return self._vg(theta, self.scale)
+
+    def cost(self, theta):
+        return self._cost(theta, self.scale)
+
+
+def _summary(t) -> dict:
+    return {k: float(jnp.mean(v)) for k, v in t.items()}
+
+
+def tune(loaded: LoadedCase, param: Parameterisation, obj: Objective, settings: Settings, out: Path,
+         *, resume: bool = False, progress=None) -> dict:
+    """Run (or resume) the tuner; writes out/checkpoint.npz and returns the history and best θ."""
+    train = Problem(loaded, param, obj, settings.samples, 0, settings.grad)
+    val = Problem(loaded, param, obj, settings.val_samples, 1, settings.grad)
+    theta0 = param.from_gains(loaded.case.gains, train.kb, train.e1_0)
+    scale = train.set_scale(theta0)
+    val.scale = scale
+    sched = optax.cosine_decay_schedule(settings.lr, settings.steps, alpha=0.1)
+    opt = optax.chain(optax.clip_by_global_norm(settings.clip), optax.adam(sched))
+    ckpt = Path(out) / "checkpoint.npz"
+    meta = json.dumps({"controller": param.controller, "settings": settings.__dict__, "raw": loaded.raw,
+                       "weights": obj.weights, "margin": obj.margin, "aggregate": obj.aggregate}, sort_keys=True,
+                      default=str)
+    if resume and ckpt.exists():
+        z = np.load(ckpt, allow_pickle=False)
+        if str(z["meta"]) != meta:
+            raise CaseError(f"--resume: {ckpt} belongs to a different case or settings; remove it or drop --resume")
+        theta = jnp.asarray(z["theta"])
+        with jax.numpy_dtype_promotion("standard"):
+            structure = jax.tree.structure(opt.init(theta))
+        opt_state = jax.tree.unflatten(structure, [jnp.asarray(z[f"opt_{i}"]) for i in range(int(z["n_opt"]))])
+        step0 = int(z["step"])
+        history = json.loads(str(z["history"]))
+        best = (float(z["best_val"]), jnp.asarray(z["best_theta"]), int(z["best_step"]))
+        since_best = int(z["since_best"])
+    else:
+        with jax.numpy_dtype_promotion("standard"):
+            opt_state = opt.init(theta0)
+        theta, step0, history = theta0, 0, []
+        v0, (tv, vm0) = val.cost(theta0)
+        best = (float(v0), theta0, 0)
+        since_best = 0
+        history.append({"step": 0, "val_cost": float(v0), "val_terms": _summary(tv),
+                        "val_breached": int(jnp.sum(breached(vm0)))})
+
+    best_breach = min([e["val_breached"] for e in history if e.get("step") == best[2] and "val_breached" in e] or [0])
+    (cost, (t, m)), g = train.value_and_grad(theta)
+    t_start = time.perf_counter()
+    step = step0
+    for step in range(step0 + 1, settings.steps + 1):
+        gnorm = float(jnp.linalg.norm(g))
+        cur_breach = bool(jnp.any(breached(m)))
+        cur_con = float(jnp.mean(t["constraint"]))
+        with jax.numpy_dtype_promotion("standard"):  # optax mixes its int32 step count with floats
+            updates, new_opt = opt.update(g, opt_state, theta)
+        accepted, rejected_candidates = False, 0
+        for h in range(settings.max_halvings + 1):
+            cand = theta + (0.5 ** h) * updates
+            (c_cost, (c_t, c_m)), c_g = train.value_and_grad(cand)
+            ok_finite = bool(jnp.isfinite(c_cost)) and bool(jnp.all(jnp.isfinite(c_g)))
+            c_breach = bool(jnp.any(breached(c_m)))
+            if ok_finite and (not c_breach or (cur_breach and float(jnp.mean(c_t["constraint"])) < cur_con)):
+                accepted = True
+                break
+            rejected_candidates += 1
+        entry = {"step": step, "cost": float(cost), "terms": _summary(t), "grad_norm": gnorm,
+                 "gains": {k: float(v) for k, v in zip(param.names, param.to_gains(theta, train.kb, train.e1_0))},
+                 "breached_candidates": rejected_candidates, "accepted": accepted}
+        if accepted:
+            theta, opt_state = cand, new_opt
+            cost, t, m, g = c_cost, c_t, c_m, c_g
+        if step % settings.val_every == 0 or step == settings.steps:
+            vc, (vt, vm) = val.cost(theta)
+            entry.update({"val_cost": float(vc), "val_terms": _summary(vt), "val_breached": int(jnp.sum(breached(vm)))})
+            n_breach = int(jnp.sum(breached(vm)))
+            # best: fewest validation plants breaching, then the lowest validation cost
+            if (n_breach, float(vc)) < (best_breach, best[0]):
+                best, since_best, best_breach = (float(vc), theta, step), 0, n_breach
+            else:
+                since_best += 1
+        history.append(entry)
+        _save(ckpt, theta, opt_state, step, history, best, since_best, meta)
+        if progress is not None:
+            progress(step, float(cost), float(jnp.mean(t["constraint"])), gnorm)
+        if since_best >= settings.patience:
+            break
+    return {"history": history, "best_theta": best[1], "best_val": best[0], "best_step": best[2],
+            "theta0": theta0, "scale": scale, "wall_s": time.perf_counter() - t_start, "last_step": step,
+            "train": train, "val": val}
+
+
+def _save(path, theta, opt_state, step, history, best, since_best, meta):
+    leaves = jax.tree.leaves(opt_state)
+    arrays = {"theta": np.asarray(theta), "step": np.asarray(step), "history": np.asarray(json.dumps(history)),
+              "best_val": np.asarray(best[0]), "best_theta": np.asarray(best[1]), "best_step": np.asarray(best[2]),
+              "since_best": np.asarray(since_best), "meta": np.asarray(meta), "n_opt": np.asarray(len(leaves))}
+    arrays.update({f"opt_{i}": np.asarray(leaf) for i, leaf in enumerate(leaves)})
+    write_npz(path, arrays)

@@ -1,0 +1,82 @@
+"""Unconstrained parameters θ ↔ gains that are valid by construction.
+
+* every positive gain is exp(θ) (gains span 1e-10 … 1e6, so log space);
+* SPC's ρ = σ(θ_ρ)·r·(kb − |e1(0)|), so condition (38) holds for every θ;
+* an optional box [low, high] on a gain maps it as low·(high/low)^σ(θ) instead.
+
+The paper's SPC preset sits on the boundary of (38) (σ = 1); it is mapped to σ = 1 − 1e-6.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+
+from phajax.case import CaseError
+from phajax.controllers import get
+
+SIGMA_EDGE = 1e-6
+
+
+def _logit(p):
+    p = jnp.clip(p, SIGMA_EDGE, 1.0 - SIGMA_EDGE)
+    return jnp.log(p) - jnp.log1p(-p)
+
+
+@dataclass(frozen=True)
+class Parameterisation:
+    controller: str
+    bounds: dict = field(default_factory=dict)  # gain name -> (low, high)
+
+    def __post_init__(self):
+        fields = get(self.controller).gains_type._fields
+        for k, b in self.bounds.items():
+            if k not in fields:
+                raise CaseError(f"tuning.bounds.{k}: not a gain of {self.controller}; allowed: {', '.join(fields)}")
+            if k == "rho":
+                raise CaseError("tuning.bounds.rho: rho is bounded by (38) through the parameterisation; bound r instead")
+            lo, hi = b
+            if not (0 < lo < hi):
+                raise CaseError(f"tuning.bounds.{k} = {list(b)!r}: must be [low, high] with 0 < low < high")
+
+    @property
+    def names(self) -> tuple:
+        return get(self.controller).gains_type._fields
+
+    def to_gains(self, theta, kb, e1_0):
+        """Gains for the unconstrained vector θ."""
+        g = {}
+        for i, k in enumerate(self.names):
+            if k == "rho":
+                continue
+            if k in self.bounds:
+                lo, hi = self.bounds[k]
+                g[k] = lo * (hi / lo) ** jax.nn.sigmoid(theta[i])
+            else:
+                g[k] = jnp.exp(theta[i])
+        if "rho" in self.names:
+            g["rho"] = jax.nn.sigmoid(theta[self.names.index("rho")]) * g["r"] * (kb - jnp.abs(e1_0))
+        return get(self.controller).gains_type(**{k: g[k] for k in self.names})
+
+    def from_gains(self, gains, kb, e1_0):
+        """θ for the gains (inverse of :meth:`to_gains`); refuses gains outside their bounds or (38)."""
+        th = []
+        for k in self.names:
+            v = float(getattr(gains, k))
+            if v <= 0:
+                raise CaseError(f"controller.{k} = {v!r}: a starting gain must be > 0")
+            if k == "rho":
+                rmax = float(gains.r) * (float(kb) - abs(float(e1_0)))
+                if v > rmax * (1 + 1e-9):
+                    raise CaseError(f"controller.rho = {v!r}: the starting rho violates (38), rho <= {rmax:.6g}")
+                th.append(_logit(jnp.asarray(v / rmax)))
+            elif k in self.bounds:
+                lo, hi = self.bounds[k]
+                if not lo <= v <= hi:
+                    raise CaseError(f"controller.{k} = {v!r}: outside tuning.bounds.{k} = [{lo!r}, {hi!r}]")
+                th.append(_logit(jnp.log(v / lo) / jnp.log(hi / lo)))
+            else:
+                th.append(jnp.log(jnp.asarray(v)))
+        return jnp.stack([jnp.asarray(t, dtype=float) for t in th])
