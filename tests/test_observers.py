@@ -24,13 +24,15 @@ def _run_dob1(form, d1, t_end, x3=2e5):
     st0 = obs.init(C, L1, L2, meas0)
     leaves0, tree = jax.tree.flatten(st0)
 
-    def f(t, z):
-        v = z[0]
-        st = jax.tree.unflatten(tree, [jnp.asarray(a) for a in z[1:]])
-        meas = Measurement(jnp.asarray(0.0), jnp.asarray(v), jnp.asarray(x3))
+    @jax.jit
+    def obs_rhs(z):
+        st = jax.tree.unflatten(tree, list(z[1:]))
+        meas = Measurement(jnp.asarray(0.0), z[0], jnp.asarray(x3))
         est = obs.estimates(C, L1, L2, st, meas)
-        dst = obs.rhs(C, L1, L2, st, meas, jnp.asarray(0.0), est)
-        return np.array([float(C.a1) * x3 + d1] + [float(a) for a in jax.tree.leaves(dst)])
+        return jnp.stack(jax.tree.leaves(obs.rhs(C, L1, L2, st, meas, jnp.asarray(0.0), est)))
+
+    def f(t, z):
+        return np.concatenate([[float(C.a1) * x3 + d1], np.asarray(obs_rhs(jnp.asarray(z)))])
 
     def d1_hat(z):
         st = jax.tree.unflatten(tree, [jnp.asarray(a) for a in z[1:]])

@@ -97,8 +97,8 @@ def test_tuner_lowers_the_cost_and_never_accepts_a_breach(tmp_path):
 
 
 def test_resume_after_a_kill_ends_in_the_same_gains(tmp_path, monkeypatch):
-    lc = parse({**SHORT, "controller": {"kind": "spc"}})
-    s = Settings(steps=4, samples=2, val_samples=2, val_every=2, lr=0.1)
+    lc = parse({**SHORT, "sim": {"T": 0.1, "window": [0.0, 0.1]}, "controller": {"kind": "spc"}})
+    s = Settings(steps=3, samples=2, val_samples=2, val_every=1, lr=0.1)
     full = tune(lc, Parameterisation("spc"), Objective(), s, tmp_path / "a")
     calls = {"n": 0}
 

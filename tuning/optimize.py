@@ -121,6 +121,21 @@ class Problem:
         return self._cost(theta, self.scale)
 
 
+_PROBLEMS: dict = {}
+
+
+def problem(loaded, param, obj, n, seed_offset, grad) -> Problem:
+    """A Problem, reused within a process for the same inputs (so a resumed run does not recompile)."""
+    key = (json.dumps(loaded.raw, sort_keys=True, default=str), param.controller,
+           tuple(sorted(param.bounds.items())), tuple(sorted(obj.weights.items())), obj.margin, obj.aggregate,
+           obj.alpha, n, seed_offset, grad)
+    if key not in _PROBLEMS:
+        if len(_PROBLEMS) > 8:
+            _PROBLEMS.clear()
+        _PROBLEMS[key] = Problem(loaded, param, obj, n, seed_offset, grad)
+    return _PROBLEMS[key]
+
+
 def _summary(t) -> dict:
     return {k: float(jnp.mean(v)) for k, v in t.items()}
 
@@ -128,8 +143,8 @@ def _summary(t) -> dict:
 def tune(loaded: LoadedCase, param: Parameterisation, obj: Objective, settings: Settings, out: Path,
          *, resume: bool = False, progress=None) -> dict:
     """Run (or resume) the tuner; writes out/checkpoint.npz and returns the history and best θ."""
-    train = Problem(loaded, param, obj, settings.samples, 0, settings.grad)
-    val = Problem(loaded, param, obj, settings.val_samples, 1, settings.grad)
+    train = problem(loaded, param, obj, settings.samples, 0, settings.grad)
+    val = problem(loaded, param, obj, settings.val_samples, 1, settings.grad)
     theta0 = param.from_gains(loaded.case.gains, train.kb, train.e1_0)
     scale = train.set_scale(theta0)
     val.scale = scale
