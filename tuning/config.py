@@ -13,7 +13,7 @@
     samples = 4          # training plants (from [uncertainty]; the nominal plant without it)
     val_samples = 8      # validation plants (seed + 1)
     lr = 0.05            # Adam learning rate (cosine decay to 10 %)
-    grad = "rev"         # "rev" (checkpointed reverse mode) or "fwd"
+    grad = "fwd"         # "fwd" (forward mode, default: faster here) or "rev" (checkpointed reverse)
     bounds = { k1 = [1e3, 1e7] }   # optional box bounds per gain
 """
 

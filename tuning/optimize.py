@@ -50,7 +50,7 @@ class Settings:
     val_every: int = 5
     patience: int = 4
     max_halvings: int = 5
-    grad: str = "rev"  # "rev" (checkpointed reverse mode) or "fwd" (forward mode, jacfwd)
+    grad: str = "fwd"  # "fwd" (jacfwd, the default by measurement: docs/performance.md) or "rev" (checkpointed)
 
     def __post_init__(self):
         for k in ("steps", "samples", "val_samples", "val_every", "patience"):
@@ -77,7 +77,7 @@ class Problem:
     """The differentiable cost of θ on a fixed batch of plants."""
 
     def __init__(self, loaded: LoadedCase, param: Parameterisation, obj: Objective, n: int, seed_offset: int,
-                 grad: str = "rev"):
+                 grad: str = "fwd"):
         self.loaded, self.param, self.obj = loaded, param, obj
         cfg = loaded.config
         self.config = SimConfig(**{**cfg.__dict__, "checkpoint": checkpoint_segment(cfg.n_samples) if grad == "rev" else 0})
