@@ -218,7 +218,7 @@ def rk4_step(f, t, x, dt, refs):
 
 
 class Status(NamedTuple):
-    """Running checks, updated at every RK4 step (times in s; +inf means 'never')."""
+    """Running checks, updated at every sample instant (times in s; +inf means never)."""
 
     first_violation: jnp.ndarray  # first t with |e1| ≥ kb
     first_breach: jnp.ndarray  # first t with |s| ≥ ρ (SPC)
