@@ -66,7 +66,7 @@ def lemma1_check(loaded, res) -> dict:
 
 def table_markdown(rows: dict, window) -> str:
     lines = [
-        f"| Controller | MAX (mm) | ISE (mm²·s) | ITAE (mm·s²) | max abs e1 / kb | within kb |",
+        "| Controller | MAX (mm) | ISE (mm²·s) | ITAE (mm·s²) | max abs e1 / kb | within kb |",
         "|---|---|---|---|---|---|",
     ]
     for name, r in rows.items():

@@ -25,7 +25,6 @@ if __name__ == "__main__" and "--xla_force_host_platform_device_count" not in os
                                f" --xla_force_host_platform_device_count={os.cpu_count()}").strip()
 
 import jax  # noqa: E402
-import numpy as np  # noqa: E402
 
 from phajax import montecarlo as mc  # noqa: E402
 from phajax import plots  # noqa: E402

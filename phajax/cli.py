@@ -183,8 +183,6 @@ def _default_case() -> Path:
 
 
 def _cmd_tune(args) -> int:
-    import jax
-    import numpy as np
 
     from . import case as case_mod
     from .io import write_json, write_text

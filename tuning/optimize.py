@@ -33,7 +33,7 @@ import optax
 
 from phajax import uncertainty as unc
 from phajax.case import CaseError, LoadedCase
-from phajax.io import write_json, write_npz
+from phajax.io import write_npz
 from phajax.simulate import SimConfig, checkpoint_segment, simulate
 
 from .objective import Objective, aggregate, breached, per_plant_cost, terms
