@@ -19,6 +19,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from phajax import plots  # noqa: E402
 from phajax.case import paper_case  # noqa: E402
 from phajax.conditions import condition_38, lemma1_bounds, rho_max, theorem1  # noqa: E402
 from phajax.io import save_figure, write_json, write_text  # noqa: E402
@@ -90,15 +91,9 @@ def figures(results, out: Path):
     save_figure(fig, out / "fig3_tracking.png")
     plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(8, 3.5))
-    for name, (_, r) in results.items():
-        ax.plot(t, np.asarray(r.trajectory.signals.e1) * MM, color=COLORS[name], lw=1, label=name.upper())
-    for sgn in (1, -1):
-        ax.axhline(sgn * kb, color="k", ls="--", lw=1)
-    ax.set(xlabel="t [s]", ylabel="$e_1$ [mm]", title="Fig. 4: tracking errors against $\\pm k_b$")
-    ax.legend(loc="upper right")
-    save_figure(fig, out / "fig4_errors.png")
-    plt.close(fig)
+    plots.errors_against_kb(
+        [(t, np.asarray(r.trajectory.signals.e1) * MM, name.upper(), COLORS[name]) for name, (_, r) in results.items()],
+        kb, "Fig. 4: tracking errors against $\\pm k_b$", out / "fig4_errors.png", ylabel="$e_1$ [mm]")
 
     chk = lemma1_check(spc_loaded, spc)
     sig = spc.trajectory.signals

@@ -259,35 +259,18 @@ def _before_after(loaded, val, theta0, theta1) -> dict:
 
 
 def _tune_plots(loaded, res, g0, g1, out):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
 
-    from .io import save_figure
+    from . import plots
     from .simulate import simulate
 
-    h = [e for e in res["history"] if "cost" in e]
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    ax.plot([e["step"] for e in h], [e["cost"] for e in h], "o-", ms=3, label="training cost")
-    v = [e for e in res["history"] if "val_cost" in e]
-    ax.plot([e["step"] for e in v], [e["val_cost"] for e in v], "s--", ms=4, label="validation cost")
-    ax.set(xlabel="step", ylabel="cost (relative to the start)", yscale="log", title="Tuning")
-    ax.legend()
-    save_figure(fig, out / "cost.png")
-    plt.close(fig)
-    fig, ax = plt.subplots(figsize=(8, 3.5))
-    kb = float(loaded.case.kb) * 1e3
+    plots.tuning_cost(res["history"], out / "cost.png")
+    curves = []
     for g, lab, col in ((g0, "start", "C0"), (g1, "tuned", "C3")):
         tr = simulate(loaded.case.__class__(**{**loaded.case.__dict__, "gains": g}), loaded.config).trajectory
-        ax.plot(np.asarray(tr.t), np.asarray(tr.signals.e1) * 1e3, color=col, lw=1, label=lab)
-    for sgn in (1, -1):
-        ax.axhline(sgn * kb, color="k", ls="--", lw=1)
-    ax.set(xlabel="t [s]", ylabel="e1 [mm]", title="Nominal plant: tracking error before and after tuning")
-    ax.legend(loc="upper right")
-    save_figure(fig, out / "errors_before_after.png")
-    plt.close(fig)
+        curves.append((np.asarray(tr.t), np.asarray(tr.signals.e1) * 1e3, lab, col))
+    plots.errors_against_kb(curves, float(loaded.case.kb) * 1e3,
+                            "Nominal plant: tracking error before and after tuning", out / "errors_before_after.png")
 
 
 def _cmd_reproduce(args) -> int:

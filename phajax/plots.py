@@ -74,3 +74,31 @@ def mc_violation_map(res: dict, ranked: list, kb_mm: float, out: Path) -> Path |
     p = save_figure(fig, out / "violation_map.png")
     plt.close(fig)
     return p
+
+
+def errors_against_kb(curves, kb_mm: float, title: str, path: Path, ylabel: str = "e1 [mm]") -> Path:
+    """Tracking errors of several runs against ±kb. ``curves``: (t [s], e1 [mm], label, colour)."""
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    for t, e1_mm, label, color in curves:
+        ax.plot(t, e1_mm, color=color, lw=1, label=label)
+    for sgn in (1, -1):
+        ax.axhline(sgn * kb_mm, color="k", ls="--", lw=1)
+    ax.set(xlabel="t [s]", ylabel=ylabel, title=title)
+    ax.legend(loc="upper right")
+    p = save_figure(fig, path)
+    plt.close(fig)
+    return p
+
+
+def tuning_cost(history: list, path: Path) -> Path:
+    """Training and validation cost against the optimiser step."""
+    h = [e for e in history if "cost" in e]
+    v = [e for e in history if "val_cost" in e]
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot([e["step"] for e in h], [e["cost"] for e in h], "o-", ms=3, label="training cost")
+    ax.plot([e["step"] for e in v], [e["val_cost"] for e in v], "s--", ms=4, label="validation cost")
+    ax.set(xlabel="step", ylabel="cost (relative to the start)", yscale="log", title="Tuning")
+    ax.legend()
+    p = save_figure(fig, path)
+    plt.close(fig)
+    return p
