@@ -12,6 +12,10 @@ Bad input raises :class:`CaseError` with one line naming the key, the value and 
     [sim]             T, dt, sample_dt [s], window = [t0, t1] [s], observer = "derivative" | "printed"
     [initial]         y [m], v [m/s], dp [Pa]       (plant state at t = 0; default at rest at 0)
     [uncertainty]     distributions for Monte-Carlo runs (see :mod:`phajax.uncertainty`)
+    [rig]             run on the virtual rig: sampling, sensors, actuator limits (:mod:`phajax.rig.case`)
+
+A top-level ``include = "other.toml"`` (relative to the case file) reads that file first; the
+case's own tables override it key by key (how the three rig cases share one calibrated rig).
 
 A gains file (what ``phajax tune`` writes) holds a ``[controller]`` table; ``load(case, gains=…)``
 puts it in place of the case's.
@@ -55,6 +59,7 @@ class LoadedCase:
     config: SimConfig
     controller: str
     raw: dict = field(default_factory=dict, compare=False)  # the validated input, for fingerprints
+    rig: Any = None  # phajax.rig.case.RigSetup when the case has a [rig] section
 
     @property
     def uncertainty(self) -> dict:
@@ -72,6 +77,7 @@ SECTIONS = {
     "initial": {"y", "v", "dp"},
     "uncertainty": None,  # validated by phajax.uncertainty against the built case
     "tuning": None,  # read and validated by the tuning package (phajax itself does not use it)
+    "rig": None,  # validated by phajax.rig.case
 }
 
 DISTURBANCES = {"paper": paper_disturbance, "none": no_disturbance}
@@ -214,7 +220,12 @@ def parse(raw: dict) -> LoadedCase:
 
     model = ModelParams(nominal=plant, mismatch=mm)
     x0 = PlantState(_a(y0), _a(v0), _a(p0))
-    loaded = LoadedCase(Case(plant, model, reference, gains, _a(kb), x0), config, name, raw)
+    rig = None
+    if "rig" in raw:
+        from .rig.case import parse as parse_rig
+
+        rig = parse_rig(raw["rig"], T=T, window=window, kb=kb, observer=observer)
+    loaded = LoadedCase(Case(plant, model, reference, gains, _a(kb), x0), config, name, raw, rig)
     if "uncertainty" in raw:
         from . import uncertainty
 
@@ -245,9 +256,31 @@ def with_gains(raw: dict, gains_raw: dict) -> dict:
     return {**raw, "controller": dict(ctl)}
 
 
+def _with_include(raw: dict, path: Path, depth: int = 0) -> dict:
+    inc = raw.get("include")
+    if inc is None:
+        return raw
+    if not isinstance(inc, str):
+        raise CaseError(f"include = {inc!r}: must be a file name (a string)")
+    if depth > 4:
+        raise CaseError(f"include = {inc!r}: includes nested more than 4 deep")
+    base_path = (path.parent / inc)
+    base = _with_include(read_toml(base_path, "included file"), base_path, depth + 1)
+    merged = {k: (dict(v) if isinstance(v, dict) else v) for k, v in base.items()}
+    for k, v in raw.items():
+        if k == "include":
+            continue
+        if isinstance(v, dict) and isinstance(merged.get(k), dict):
+            merged[k] = {**merged[k], **v}
+        else:
+            merged[k] = v
+    merged.pop("include", None)
+    return merged
+
+
 def load(path: str | Path, gains: str | Path | None = None) -> LoadedCase:
     """Read and validate a TOML case file, with the gains of a gains file if given."""
-    raw = read_toml(path)
+    raw = _with_include(read_toml(path), Path(path))
     if gains is not None:
         raw = with_gains(raw, read_toml(gains, "gains file"))
     return parse(raw)

@@ -28,16 +28,29 @@ def _cmd_simulate(args) -> int:
 
     loaded = case_mod.load(args.case, gains=args.gains)
     if args.sample is not None:
+        if loaded.rig is not None:
+            raise CaseError("--sample: Monte-Carlo replay is for simulation cases; this case has a [rig] section")
         return _replay(args, loaded)
     t0 = time.perf_counter()
-    res = jax.block_until_ready(simulate(loaded.case, loaded.config))
+    if loaded.rig is not None:
+        from .rig import RigCase, simulate_rig
+        from .rig.loop import trajectory_arrays as rig_arrays
+
+        key = jax.random.PRNGKey(loaded.rig.seed)
+        res = jax.block_until_ready(simulate_rig(RigCase(loaded.case, loaded.rig.params), loaded.rig.config, key))
+        arrays = rig_arrays(res.trajectory)
+        where = f"virtual rig (Ts = {loaded.rig.config.Ts:g} s, seed {loaded.rig.seed})"
+    else:
+        res = jax.block_until_ready(simulate(loaded.case, loaded.config))
+        arrays = trajectory_arrays(res.trajectory)
+        where = "simulation"
     wall = time.perf_counter() - t0
     rep = report(res.metrics)
     out = Path(args.out)
-    write_npz(out / "trajectory.npz", trajectory_arrays(res.trajectory))
+    write_npz(out / "trajectory.npz", arrays)
     write_json(out / "metrics.json", rep)
     flag = "VIOLATED" if rep["violated"] else "within kb"
-    print(f"{loaded.controller}: MAX {rep['max_mm']:.4f} mm, ISE {rep['ise_mm2s']:.4g} mm^2*s, "
+    print(f"{loaded.controller} on the {where}: MAX {rep['max_mm']:.4f} mm, ISE {rep['ise_mm2s']:.4g} mm^2*s, "
           f"ITAE {rep['itae']:.4g} mm*s^2 over {list(loaded.config.window)} s; {flag}; "
           f"{wall:.1f} s (compile included) -> {out}")
     return 0
@@ -63,6 +76,12 @@ def _replay(args, loaded) -> int:
     write_json(Path(args.out) / "sample.json", out)
     print(json.dumps(out, indent=2))
     return 0
+
+
+def _no_rig(loaded, cmd):
+    if loaded.rig is not None:
+        raise CaseError(f"[rig]: '{cmd}' runs on simulation cases; this case runs on the virtual rig "
+                        "(use 'phajax simulate' or 'phajax reproduce rig'; docs/rig.md)")
 
 
 def _positive_int(name, v):
@@ -95,6 +114,7 @@ def _cmd_montecarlo(args) -> int:
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
         jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
     loaded = case_mod.load(args.case, gains=args.gains)
+    _no_rig(loaded, "montecarlo")
     spec = unc.parse(loaded.uncertainty, loaded.case, require=True)
     if args.seed is not None:
         if args.seed < 0:
@@ -204,6 +224,7 @@ def _cmd_tune(args) -> int:
     if args.samples is not None and args.samples <= 0:
         raise CaseError(f"--samples = {args.samples!r}: must be a whole number > 0")
     loaded = case_mod.parse(raw)
+    _no_rig(loaded, "tune")
     param, obj, settings = tcfg.parse(raw.get("tuning"), loaded.controller, steps=args.steps, samples=args.samples)
     param.from_gains(loaded.case.gains, loaded.case.kb, 0.0)  # starting gains valid, before anything is written
     out = Path(args.out)
@@ -279,9 +300,17 @@ def _cmd_reproduce(args) -> int:
 
         if args.T is not None and args.T <= 0:
             raise CaseError(f"--T = {args.T!r}: must be > 0")
-        paper_simulation.main(Path(args.out), T=args.T if args.T is not None else 20.0)
+        paper_simulation.main(Path(args.out if args.out is not None else "out/paper-sim"), T=args.T if args.T is not None else 20.0)
         return 0
-    raise CaseError(f"reproduce {args.what!r}: unknown; allowed: paper-sim")
+    if args.what == "rig":
+        from experiments import rig_reproduction
+
+        if args.T is not None and args.T <= 0:
+            raise CaseError(f"--T = {args.T!r}: must be > 0")
+        out = Path(args.out if args.out is not None else "out/rig")
+        rig_reproduction.main(out, repeats=args.repeats, T=args.T)
+        return 0
+    raise CaseError(f"reproduce {args.what!r}: unknown; allowed: paper-sim, rig")
 
 
 def _cmd_conditions(args) -> int:
@@ -335,10 +364,11 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--num-processes", type=int, default=None)
     m.add_argument("--process-id", type=int, default=None)
     m.set_defaults(func=_cmd_montecarlo)
-    r = sub.add_parser("reproduce", help="reproduce the paper: paper-sim (section 5.1)")
-    r.add_argument("what", choices=["paper-sim"])
-    r.add_argument("--out", default="out/paper-sim", help="output folder (default out/paper-sim)")
-    r.add_argument("--T", type=float, default=None, help="horizon [s] (default 20; shorter for a smoke run)")
+    r = sub.add_parser("reproduce", help="reproduce the paper: paper-sim (section 5.1) or rig (Tables 1-3 on the virtual rig)")
+    r.add_argument("what", choices=["paper-sim", "rig"])
+    r.add_argument("--out", default=None, help="output folder (default out/paper-sim or out/rig)")
+    r.add_argument("--T", type=float, default=None, help="horizon [s] (default: the cases'; shorter for a smoke run)")
+    r.add_argument("--repeats", type=int, default=1, help="rig: noise seeds per controller and case (mean and spread)")
     r.set_defaults(func=_cmd_reproduce)
     t = sub.add_parser("tune", help="tune a controller's gains by gradient descent (default: SPC, paper case)")
     t.add_argument("case", nargs="?", default=None, help="TOML case (default: the built-in paper case with uncertainty)")

@@ -8,7 +8,9 @@ with ``coeffs`` the controller's (mismatched) model coefficients at the measured
 ``ref`` the reference sample and ``est`` the DOB estimates. Gains are an argument, never closed
 over, so they stay differentiable and vmappable. A law with internal states (BDC's
 dynamic-surface filters) returns their time derivative in ``ControlOutput.state_dot``; ``init``
-gives their initial value.
+gives their initial value; ``decay(gains)`` (optional) gives, for each such state, the rate
+λ of its own first-order dynamics ẋ = −λ·(x − target), which the sampled-data rig
+(:mod:`phajax.rig`) uses to discretise it exactly for a held target.
 
 To add a controller: write ``mylaw.py`` with a ``Gains`` NamedTuple (which must carry the
 observer gains ``h1`` and ``h2``), ``init``, ``law`` and a ``PAPER`` preset, build a
@@ -17,7 +19,7 @@ observer gains ``h1`` and ``h2``), ``init``, ``law`` and a ``PAPER`` preset, bui
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from typing import Callable, NamedTuple, Optional
 
 
 class Controller(NamedTuple):
@@ -27,6 +29,7 @@ class Controller(NamedTuple):
     law: Callable
     preset: Callable  # () -> Gains, the paper's gains
     description: str
+    decay: Optional[Callable] = None  # gains -> state-shaped decay rates [1/s] (laws with states)
 
 
 def no_state_init(gains, coeffs, meas, ref, est):

@@ -70,6 +70,11 @@ def law(g: Gains, c, st: State, meas, ref, est) -> ControlOutput:
                          state_dot=State(alpha1d=alpha1d_dot, alpha2d=alpha2d_dot))
 
 
+def decay(g: Gains) -> State:
+    """The filters' rates 1/τ1, 1/τ2 (for the rig's exact discretisation of the filters)."""
+    return State(alpha1d=1.0 / g.tau1, alpha2d=1.0 / g.tau2)
+
+
 CONTROLLER = Controller(
     name="bdc",
     gains_type=Gains,
@@ -77,4 +82,5 @@ CONTROLLER = Controller(
     law=law,
     preset=paper_gains,
     description="backstepping with dynamic surface control (eqs. 75-79)",
+    decay=decay,
 )

@@ -1,0 +1,292 @@
+"""The virtual rig (issue 3): filters, quantiser, limits, full vs reduced model, convergence, cases."""
+
+import dataclasses
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import signal
+
+from phajax.case import load, paper_case
+from phajax.cli import main as cli_main
+from phajax.rig import RigCase, RigConfig, simulate_rig
+from phajax.rig import hydraulics, sensors
+from phajax.rig.params import default_rig
+from phajax.simulate import simulate
+
+CASES = Path(__file__).resolve().parents[1] / "experiments" / "cases"
+f = lambda x: jnp.asarray(x, dtype=float)  # noqa: E731
+
+
+def ideal_rig():
+    r = default_rig()
+    return r._replace(sensors=r.sensors._replace(encoder_step=f(0.0), pressure_noise=f(0.0)),
+                      actuator=r.actuator._replace(u_max=f(1e6), speed_max=f(1e6)),
+                      hydraulics=r.hydraulics._replace(p0=f(5e6), p_charge=f(1e5), p_relief=f(1e9)))
+
+
+# --- sensors ---------------------------------------------------------------------------------
+
+
+def test_butterworth_is_scipys_design_and_matches_the_analogue_filter_at_low_frequency():
+    Ts, fc = 1e-3, 20.0
+    bq = sensors.butterworth2(f(fc), Ts)
+    b, a = signal.butter(2, fc, fs=1 / Ts)
+    np.testing.assert_allclose([bq.b0, bq.b1, bq.b2], b, rtol=1e-12)
+    np.testing.assert_allclose([1.0, bq.a1, bq.a2], a, rtol=1e-12, atol=1e-15)
+    ba, aa = signal.butter(2, 2 * np.pi * fc, analog=True)
+    freqs = np.array([1.0, 5.0, 10.0, 20.0, 40.0])
+    _, h_an = signal.freqs(ba, aa, worN=2 * np.pi * freqs)
+    z = np.exp(-1j * 2 * np.pi * freqs * Ts)
+    h_d = (float(bq.b0) + float(bq.b1) * z + float(bq.b2) * z**2) / (1 + float(bq.a1) * z + float(bq.a2) * z**2)
+    # prewarped at fc: the same gain there (−3 dB); Tustin's warping stays small below fc
+    np.testing.assert_allclose(abs(h_d[3]), 1 / np.sqrt(2), rtol=1e-9)
+    np.testing.assert_allclose(abs(h_d[:4]), abs(h_an[:4]), rtol=2e-3)  # up to fc
+    np.testing.assert_allclose(abs(h_d[4]), abs(h_an[4]), rtol=1e-2)  # an octave above: warping 0.7 %
+    np.testing.assert_allclose(np.angle(h_d), np.angle(h_an), atol=np.deg2rad(3.0))
+    assert np.degrees(np.angle(h_d[3])) == pytest.approx(-90.0, abs=4.0)
+
+    # and filter_step realises that response: a 10 Hz sine comes out with |H| and the phase of H
+    t = np.arange(3000) * Ts
+    x = jnp.asarray(np.sin(2 * np.pi * 10.0 * t))
+    _, y = jax.lax.scan(lambda st, xi: sensors.filter_step(bq, st, xi)[::-1], sensors.filter_init(bq, f(0.0)), x)
+    y = np.asarray(y)[1000:]
+    h10 = h_d[2]
+    expect = abs(h10) * np.sin(2 * np.pi * 10.0 * t[1000:] + np.angle(h10))
+    np.testing.assert_allclose(y, expect, atol=1e-6)
+
+
+def test_filter_starts_at_rest_on_its_input():
+    bq = sensors.butterworth2(f(20.0), 1e-3)
+    st = sensors.filter_init(bq, f(3.5))
+    for _ in range(5):
+        y, st = sensors.filter_step(bq, st, f(3.5))
+        assert float(y) == pytest.approx(3.5, rel=1e-12)
+
+
+def test_quantiser_rounds_to_counts_and_passes_gradients_through():
+    q = f(5e-6)
+    y = jnp.linspace(-1e-3, 1e-3, 1001)
+    yq = sensors.quantise(y, q)
+    np.testing.assert_allclose(np.asarray(yq / q), np.round(np.asarray(yq / q)), atol=1e-9)
+    assert float(jnp.max(jnp.abs(yq - y))) <= 0.5 * 5e-6 * (1 + 1e-9)
+    assert float(jax.grad(lambda v: sensors.quantise(v, q))(f(1.23e-4))) == 1.0
+    assert float(sensors.quantise(f(1.234567e-4), f(0.0))) == 1.234567e-4
+
+
+def test_pressure_readings_are_clipped_to_the_range_and_seeded():
+    s = default_rig().sensors._replace(pressure_noise=f(1e5))
+    key = jax.random.PRNGKey(7)
+    r1, r2 = sensors.pressure_readings(s, f(-5e5), f(2e7), key, 3)
+    assert float(r1) == 0.0 and float(r2) == float(s.pressure_range)
+    a = sensors.pressure_readings(s, f(1e6), f(1e6), key, 3)
+    b = sensors.pressure_readings(s, f(1e6), f(1e6), key, 3)
+    c = sensors.pressure_readings(s, f(1e6), f(1e6), key, 4)
+    assert float(a[0]) == float(b[0]) and float(a[0]) != float(c[0])
+
+
+# --- plant -------------------------------------------------------------------------------------
+
+
+def test_full_model_reduces_to_eq10_when_the_valves_are_shut():
+    p = paper_case("spc").case.plant
+    rig = ideal_rig()
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        y, v = rng.uniform(-0.03, 0.03), rng.uniform(-0.1, 0.1)
+        p1, p2 = rng.uniform(2e6, 8e6, 2)
+        u = rng.uniform(-3, 3)
+        x = hydraulics.RigPlantState(f(y), f(v), f(p1), f(p2), f(0.0))
+        full = hydraulics.rhs(p, rig, f(0.3), x, f(u), full=True, motor=False)
+        red = hydraulics.rhs(p, rig, f(0.3), x, f(u), full=False, motor=False)
+        np.testing.assert_allclose(float(full.p1 - full.p2), float(red.p1 - red.p2), rtol=1e-10)
+        assert float(full.x2) == float(red.x2)
+        # and (10) itself: ε·ẋ3 = b1·u − b2·x2 − b3·x3 with the core's coefficients
+        from phajax.plant import PlantState, rhs as core_rhs
+
+        core = core_rhs(p, f(0.3), PlantState(f(y), f(v), f(p1 - p2)), f(u))
+        np.testing.assert_allclose(float(red.p1 - red.p2), float(core.x3), rtol=1e-10)
+        np.testing.assert_allclose(float(red.x2), float(core.x2), rtol=1e-12)
+
+
+def test_full_and_reduced_rigs_agree_in_closed_loop_with_limits_inactive():
+    case = paper_case("spc").case
+    cfg = RigConfig(T=1.0, window=(0.5, 1.0), filters=False)
+    a = simulate_rig(RigCase(case, ideal_rig()), cfg).trajectory
+    b = simulate_rig(RigCase(case, ideal_rig()), dataclasses.replace(cfg, plant="reduced")).trajectory
+    np.testing.assert_allclose(np.asarray(a.y), np.asarray(b.y), atol=1e-9)
+    np.testing.assert_allclose(np.asarray(a.p1 - a.p2), np.asarray(b.p1 - b.p2), rtol=1e-6, atol=1.0)
+
+
+def _open_loop(p, rig, u, T, spring=1e8, dt=2.5e-4):
+    rig = rig._replace(load=rig.load._replace(spring_stiffness=f(spring), spring_compression0=f(0.0)))
+    x0, unravel = jax.flatten_util.ravel_pytree(hydraulics.initial_state(p, rig, f(0.0), f(0.0), f(0.0)))
+
+    def fn(t, xv, _):
+        return jax.flatten_util.ravel_pytree(hydraulics.rhs(p, rig, t, unravel(xv), f(u), full=True, motor=False))[0], None
+
+    from phajax.simulate import rk4_step
+
+    def body(x, k):
+        x, _ = rk4_step(fn, k * dt, x, dt, (None, None, None))
+        return x, unravel(x)
+
+    _, xs = jax.lax.scan(body, x0, jnp.arange(round(T / dt), dtype=float))
+    return xs
+
+
+def test_relief_valve_caps_the_pressure_and_the_charge_valve_feeds_the_low_side():
+    import jax.flatten_util  # noqa: F401
+
+    p = paper_case("spc").case.plant
+    rig = default_rig()
+    h = rig.hydraulics
+    xs = _open_loop(p, rig, 5.0, 0.5)  # the pump pushes against a near-rigid spring (a wall)
+    flow = float(p.D * p.Km * 5.0)
+    cap = float(h.p_relief) + flow / float(h.relief_conductance)
+    assert float(jnp.max(xs.p1)) <= cap * (1 + 1e-3)
+    assert float(jnp.max(xs.p1)) > float(h.p_relief)  # it does reach the valve
+    assert float(jnp.min(xs.p2)) >= float(h.p_charge) - flow / float(h.charge_conductance) * 1.001
+    # without the valves the pressure would climb far above
+    shut = rig._replace(hydraulics=h._replace(relief_conductance=f(0.0)))
+    assert float(jnp.max(_open_loop(p, shut, 5.0, 0.5).p1)) > 3 * cap
+
+
+def test_saturation_and_speed_limit_bound_what_the_drive_gets():
+    case = paper_case("spc").case
+    rig = default_rig()
+    rig = rig._replace(actuator=rig.actuator._replace(u_max=f(1.0), speed_max=f(3.0)))
+    res = simulate_rig(RigCase(case, rig), RigConfig(T=1.0, window=(0.5, 1.0)))
+    u = np.asarray(res.trajectory.signals.u)
+    assert np.max(np.abs(u)) == pytest.approx(1.0)  # the limit is reached and never exceeded
+    assert float(res.metrics.max_abs_u) <= 1.0
+    assert np.max(np.abs(np.asarray(res.trajectory.rig.omega))) <= 3.0 + 1e-12
+
+
+# --- the sampled loop ---------------------------------------------------------------------------
+
+
+def test_sampled_loop_converges_to_the_continuous_one_as_Ts_shrinks():
+    lc = paper_case("spc", T=1.0, window=[0.5, 1.0])
+    core = simulate(lc.case, lc.config).trajectory
+    errs = []
+    for Ts in (1e-3, 5e-4, 2.5e-4, 1.25e-4):
+        cfg = RigConfig(T=1.0, Ts=Ts, dt=min(Ts, 2.5e-4), window=(0.5, 1.0), plant="reduced", filters=False)
+        tr = simulate_rig(RigCase(lc.case, ideal_rig()), cfg).trajectory
+        stride = round(1e-3 / Ts)
+        errs.append(float(np.max(np.abs(np.asarray(tr.signals.e1)[::stride] - np.asarray(core.signals.e1)))))
+    # first order in Ts (zero-order hold, backward differences): halving Ts about halves the gap
+    ratios = np.array(errs[:-1]) / np.array(errs[1:])
+    assert np.all(ratios > 1.6), (errs, ratios)
+    assert errs[-1] < 0.2 * errs[0]
+
+
+def test_dob_discretisation_is_unbiased_for_a_constant_disturbance():
+    # the rig's DOB update on samples of v(t) = a·t under constant Δp: w1 = a − a1·Δp exactly
+    from phajax.params import coefficients
+
+    c = coefficients(paper_case("spc").case.plant, 0.0)
+    Ts, l1, a, dp = 1e-3, 2000.0, 0.7, 0.0
+    d_true = a - float(c.a1) * dp
+    e = np.exp(-l1 * Ts)
+    d_hat, z = 0.0, -l1 * 0.0  # the rig's form, and the core's z-form discretised with v, Δp held
+    for k in range(1, 200):
+        v_prev, v = a * (k - 1) * Ts, a * k * Ts
+        d_hat = e * d_hat + (1 - e) * ((v - v_prev) / Ts - float(c.a1) * dp)
+        z = e * z - (1 - e) * (float(c.a1) * dp + l1 * v_prev)  # exact for held inputs …
+        z_hat = z + l1 * v
+    assert d_hat == pytest.approx(d_true, rel=1e-9)
+    # … yet it scales the rate part by l1·Ts/(1 − e^{−l1·Ts}) = 2.31: why the rig uses the difference form
+    assert z_hat == pytest.approx(a * l1 * Ts / (1 - e), rel=1e-6)
+    assert z_hat > 2.3 * d_true
+
+
+def test_same_seed_same_numbers_other_seed_other_numbers():
+    lc = load(CASES / "rig_case1.toml")
+    rc = RigCase(lc.case, lc.rig.params)
+    cfg = dataclasses.replace(lc.rig.config, T=0.5, window=(0.25, 0.5))
+    a = simulate_rig(rc, cfg, jax.random.PRNGKey(1), save=False).metrics
+    b = simulate_rig(rc, cfg, jax.random.PRNGKey(1), save=False).metrics
+    c = simulate_rig(rc, cfg, jax.random.PRNGKey(2), save=False).metrics
+    assert float(a.ise) == float(b.ise) and float(a.max_abs_e1) == float(b.max_abs_e1)
+    assert float(a.ise) != float(c.ise)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3])
+def test_each_rig_case_runs_on_a_short_horizon(n):
+    lc = load(CASES / f"rig_case{n}.toml")
+    cfg = dataclasses.replace(lc.rig.config, T=1.0, window=(0.5, 1.0))
+    res = simulate_rig(RigCase(lc.case, lc.rig.params), cfg, jax.random.PRNGKey(lc.rig.seed), save=False)
+    assert bool(res.metrics.finite)
+    assert not bool(res.metrics.violated)
+    assert 0 < float(res.metrics.max_abs_e1) < float(lc.case.kb)
+
+
+def test_rig_cases_share_one_calibrated_rig():
+    raws = [load(CASES / f"rig_case{n}.toml") for n in (1, 2, 3)]
+    for lc in raws[1:]:
+        assert lc.case.plant == raws[0].case.plant or jax.tree.all(
+            jax.tree.map(lambda a, b: bool(a == b), lc.case.plant, raws[0].case.plant))
+        assert float(lc.case.gains.h1) == float(raws[0].case.gains.h1)
+        s0, s1 = raws[0].rig.params.sensors, lc.rig.params.sensors
+        assert all(float(a) == float(b) for a, b in zip(s0, s1))
+
+
+# --- CLI and bad input ---------------------------------------------------------------------------
+
+
+def test_simulate_cli_runs_a_rig_case(tmp_path):
+    case = tmp_path / "c.toml"
+    case.write_text(f'include = "{CASES / "rig_case1.toml"}"\n[sim]\nT = 0.5\nwindow = [0.25, 0.5]\n')
+    assert cli_main(["simulate", str(case), "--out", str(tmp_path / "o")]) == 0
+    rep = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert rep["finite"] and rep["max_mm"] > 0
+    z = np.load(tmp_path / "o" / "trajectory.npz")
+    assert {"y_meas", "v_meas", "u_star", "p1", "p2", "e1_true"} <= set(z.files)
+
+
+@pytest.mark.parametrize("rig, key", [
+    ("filter_hz = 600.0", "rig.filter_hz"),
+    ("Ts = 1.1e-3", "rig.Ts"),
+    ("pressure_noise = -1.0", "rig.pressure_noise"),
+    ("encoder_step = 0.01", "rig.encoder_step"),
+    ("u_max = 0.0", "rig.u_max"),
+    ("cylinder_leak_fraction = 1.5", "rig.cylinder_leak_fraction"),
+    ("plant = \"half\"", "rig.plant"),
+    ("bogus = 1", "rig.bogus"),
+])
+def test_bad_rig_input_is_one_line_exit_2_nothing_written(tmp_path, capsys, rig, key):
+    case = tmp_path / "c.toml"
+    case.write_text(f"[sim]\nT = 0.5\nwindow = [0.25, 0.5]\n[rig]\n{rig}\n")
+    out = tmp_path / "o"
+    assert cli_main(["simulate", str(case), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert key in err and len(err.splitlines()) == 1
+    assert not out.exists()
+
+
+def test_rig_reproduction_smoke(tmp_path):
+    from experiments import rig_reproduction
+
+    res = rig_reproduction.main(tmp_path, repeats=2, T=0.6)
+    for case in ("case1", "case2", "case3"):
+        assert (tmp_path / f"{case}_errors.png").stat().st_size > 0
+        rows = res[case]["rows"]
+        assert set(rows) == {"spc", "rnc", "bdc"}
+        assert all(r["finite"] for r in rows.values())
+        # two noise seeds differ (SPC's measured error can be seed-independent: with its tiny
+        # pressure gain k2 the noise rarely moves the quantised position by a count)
+        assert max(r["ise_mm2s"]["sd"] for r in rows.values()) > 0
+    assert "Case 3" in (tmp_path / "tables.md").read_text()
+    assert cli_main(["reproduce", "rig", "--out", str(tmp_path / "cli"), "--T", "0.3", "--repeats", "0"]) == 2
+
+
+def test_rig_calibration_smoke(tmp_path):
+    from experiments import rig_calibration
+
+    res = rig_calibration.run(rig_calibration.SMOKE_GRID, T=1.0, out=tmp_path)
+    assert len(res["loss"]) == 2 and res["best"]["loss"] == min(res["loss"])
+    assert (tmp_path / "calibration.toml").read_text().startswith("friction")
