@@ -278,6 +278,11 @@ def _with_include(raw: dict, path: Path, depth: int = 0) -> dict:
     return merged
 
 
+def read_case(path: str | Path) -> dict:
+    """A case file's tables, with its ``include`` (if any) merged in."""
+    return _with_include(read_toml(path), Path(path))
+
+
 def load(path: str | Path, gains: str | Path | None = None) -> LoadedCase:
     """Read and validate a TOML case file, with the gains of a gains file if given."""
     raw = _with_include(read_toml(path), Path(path))

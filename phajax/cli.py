@@ -211,7 +211,7 @@ def _cmd_tune(args) -> int:
     from tuning import config as tcfg
     from tuning.optimize import tune
 
-    raw = case_mod.read_toml(args.case or _default_case())
+    raw = case_mod.read_case(args.case or _default_case())
     if args.gains:
         raw = case_mod.with_gains(raw, case_mod.read_toml(args.gains, "gains file"))
     if args.controller is not None:
@@ -224,7 +224,6 @@ def _cmd_tune(args) -> int:
     if args.samples is not None and args.samples <= 0:
         raise CaseError(f"--samples = {args.samples!r}: must be a whole number > 0")
     loaded = case_mod.parse(raw)
-    _no_rig(loaded, "tune")
     param, obj, settings = tcfg.parse(raw.get("tuning"), loaded.controller, steps=args.steps, samples=args.samples)
     param.from_gains(loaded.case.gains, loaded.case.kb, 0.0)  # starting gains valid, before anything is written
     out = Path(args.out)
@@ -256,19 +255,34 @@ def _cmd_tune(args) -> int:
     return 0
 
 
+def _run_nominal(loaded, gains, save=True):
+    """The case's nominal plant with ``gains``: on the core, or on the virtual rig (the case's seed)."""
+    import dataclasses
+
+    import jax
+
+    case = dataclasses.replace(loaded.case, gains=gains)
+    if loaded.rig is None:
+        from .simulate import simulate
+
+        return simulate(case, loaded.config, save=save)
+    from .rig import RigCase, simulate_rig
+
+    return simulate_rig(RigCase(case, loaded.rig.params), loaded.rig.config, jax.random.PRNGKey(loaded.rig.seed),
+                        save=save)
+
+
 def _before_after(loaded, val, theta0, theta1) -> dict:
     import jax.numpy as jnp
 
     from tuning.objective import breached
     from .metrics import report
-    from .simulate import simulate
 
     out = {}
     for name, th in (("start", theta0), ("tuned", theta1)):
         vc, (vt, vm) = val.cost(th)
         g = val.param.to_gains(th, val.kb, val.e1_0)
-        nom = report(simulate(loaded.case.__class__(**{**loaded.case.__dict__, "gains": g}), loaded.config,
-                              save=False).metrics)
+        nom = report(_run_nominal(loaded, g, save=False).metrics)
         row = {"val_cost": float(vc), "val_ise_mm2s_mean": float(jnp.mean(vt["ise"])),
                "val_peak_mm_max": float(jnp.max(vm.peak_abs_e1)) * 1e3, "val_breached": int(jnp.sum(breached(vm))),
                "nominal_max_mm": nom["max_mm"], "nominal_ise_mm2s": nom["ise_mm2s"],
@@ -283,12 +297,11 @@ def _tune_plots(loaded, res, g0, g1, out):
     import numpy as np
 
     from . import plots
-    from .simulate import simulate
 
     plots.tuning_cost(res["history"], out / "cost.png")
     curves = []
     for g, lab, col in ((g0, "start", "C0"), (g1, "tuned", "C3")):
-        tr = simulate(loaded.case.__class__(**{**loaded.case.__dict__, "gains": g}), loaded.config).trajectory
+        tr = _run_nominal(loaded, g).trajectory
         curves.append((np.asarray(tr.t), np.asarray(tr.signals.e1) * 1e3, lab, col))
     plots.errors_against_kb(curves, float(loaded.case.kb) * 1e3,
                             "Nominal plant: tracking error before and after tuning", out / "errors_before_after.png")

@@ -290,3 +290,15 @@ def test_rig_calibration_smoke(tmp_path):
     res = rig_calibration.run(rig_calibration.SMOKE_GRID, T=1.0, out=tmp_path)
     assert len(res["loss"]) == 2 and res["best"]["loss"] == min(res["loss"])
     assert (tmp_path / "calibration.toml").read_text().startswith("friction")
+
+
+def test_rig_gradient_check_smoke(tmp_path):
+    from experiments import rig_gradient_check
+
+    res = rig_gradient_check.run(T=0.2, steps=(3e-2, 1e-4))
+    v = res["variants"]
+    quiet = v["sampled loop, filters, full plant (no noise, quantiser, limits or valves)"]
+    assert quiet["relative_gap"]["0.0001"] < 1e-3  # smooth: the exact derivative is the limit
+    # the calibrated rig (noise dithers the quantiser): the straight-through derivative follows the
+    # cost's trend over a 3 % change of k1
+    assert v["the calibrated rig"]["relative_gap"]["0.03"] < 0.1

@@ -1,6 +1,7 @@
 """Tuning: parameterisation, objective, gradients against finite differences, the loop, resume, CLI."""
 
 import json
+from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
@@ -166,3 +167,45 @@ def test_cli_tune_bad_input_exits_2_and_writes_nothing(tmp_path):
     bad.write_text("[tuning]\nise = -1.0\n")
     assert main(["tune", str(bad), "--out", str(out)]) == 2
     assert not out.exists()
+
+
+RIG_CASE = Path(__file__).resolve().parents[1] / "experiments" / "cases" / "rig_case1.toml"
+
+
+def _rig_case(tmp_path, extra=""):
+    case = tmp_path / "rig.toml"
+    case.write_text(f'include = "{RIG_CASE}"\n[sim]\nT = 0.3\nwindow = [0.1, 0.3]\n'
+                    '[uncertainty]\nseed = 4\nm = { dist = "uniform", low = 6.4, high = 9.6 }\n' + extra)
+    return case
+
+
+def test_rig_gradient_agrees_with_central_finite_differences(tmp_path):
+    # on the rig (sampled loop, filters, two-chamber plant with charge valves, motor lag,
+    # saturation) without the encoder's quantiser and the pressure noise: with the quantiser the
+    # cost is a staircase in θ, and with the noise it has structure finer than h = 1e-4
+    # (docs/rig.md, "Gradients on the rig")
+    from phajax.case import read_case
+
+    loaded = parse(read_case(_rig_case(tmp_path, "[rig]\nencoder_step = 0.0\npressure_noise = 0.0\n")))
+    param = Parameterisation("spc")
+    pr = Problem(loaded, param, Objective(), 2, 0, "fwd")
+    th = param.from_gains(loaded.case.gains, pr.kb, pr.e1_0)
+    pr.set_scale(th)
+    (val, (_, m)), g = pr.value_and_grad(th)
+    assert np.all(np.isfinite(np.asarray(g))) and bool(np.all(np.asarray(m.finite)))
+    f = lambda x: float(pr.cost(x)[0])  # noqa: E731
+    for i in range(th.size):
+        h = 1e-4
+        e = jnp.zeros_like(th).at[i].set(h)
+        fd = (f(th + e) - f(th - e)) / (2 * h)
+        assert abs(float(g[i]) - fd) <= 1e-4 * max(1e-3, abs(fd)), (i, float(g[i]), fd)
+
+
+def test_cli_tunes_on_the_rig_and_refuses_reverse_mode(tmp_path):
+    case = _rig_case(tmp_path, "[tuning]\nsteps = 2\nsamples = 2\nval_samples = 2\nval_every = 1\n")
+    out = tmp_path / "t"
+    assert main(["tune", str(case), "--out", str(out)]) == 0
+    assert (out / "gains.toml").exists() and (out / "errors_before_after.png").exists()
+    bad = _rig_case(tmp_path / "b" if (tmp_path / "b").mkdir() is None else tmp_path, '[tuning]\ngrad = "rev"\n')
+    assert main(["tune", str(bad), "--out", str(tmp_path / "r")]) == 2
+    assert not (tmp_path / "r").exists()

@@ -73,6 +73,23 @@ def _batch(loaded: LoadedCase, n: int, seed_offset: int):
     return b.case, b.in_axes, n
 
 
+def _runner(loaded: LoadedCase, config: SimConfig, grad: str):
+    """(case, key) -> Metrics: the core simulator, or the virtual rig for a case with [rig]."""
+    if loaded.rig is None:
+        return lambda cc, _key: simulate(cc, config, save=False).metrics
+    if grad != "fwd":
+        raise CaseError(f"tuning.grad = {grad!r}: on the virtual rig only 'fwd' (forward mode) is available")
+    from phajax.rig import RigCase, simulate_rig
+
+    rp, rc = loaded.rig.params, loaded.rig.config
+    return lambda cc, key: simulate_rig(RigCase(cc, rp), rc, key, save=False).metrics
+
+
+def _keys(loaded: LoadedCase, n: int, seed_offset: int):
+    seed = 0 if loaded.rig is None else loaded.rig.seed
+    return jnp.stack([jax.random.PRNGKey(seed + 100_003 * seed_offset + i) for i in range(n)])
+
+
 class Problem:
     """The differentiable cost of θ on a fixed batch of plants."""
 
@@ -82,6 +99,10 @@ class Problem:
         cfg = loaded.config
         self.config = SimConfig(**{**cfg.__dict__, "checkpoint": checkpoint_segment(cfg.n_samples) if grad == "rev" else 0})
         self.batch, self.axes, self.n = _batch(loaded, n, seed_offset)
+        run = _runner(loaded, self.config, grad)
+        # the noise seeds of a rig case, fixed per plant for the run (common random numbers);
+        # the validation batch's are disjoint from the training batch's
+        self.keys = _keys(loaded, self.n, seed_offset)
         c = loaded.case
         self.kb = c.kb
         self.e1_0 = c.x0.x1 - c.reference(jnp.asarray(0.0)).yd
@@ -91,7 +112,7 @@ class Problem:
             gains = param.to_gains(theta, self.kb, self.e1_0)
             case = self.batch.__class__(**{**self.batch.__dict__, "gains": gains})
             axes = self.axes.__class__(**{**self.axes.__dict__, "gains": jax.tree.map(lambda _: None, gains)})
-            return jax.vmap(lambda cc: simulate(cc, self.config, save=False).metrics, in_axes=(axes,))(case)
+            return jax.vmap(run, in_axes=(axes, 0))(case, self.keys)
 
         def cost(theta, scale):
             m = metrics(theta)
