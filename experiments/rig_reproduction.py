@@ -30,7 +30,7 @@ from phajax.case import CaseError, load  # noqa: E402
 from phajax.conditions import lemma1_bounds  # noqa: E402
 from phajax.io import save_figure, write_json, write_text  # noqa: E402
 from phajax.rig import simulate_rig  # noqa: E402
-from phajax.rig.experiment import PAPER_TABLES, controller_cases  # noqa: E402
+from phajax.rig.experiment import CONTROLLERS, PAPER_TABLES, controller_cases  # noqa: E402
 
 CASES = {name: Path(__file__).parent / "cases" / f"rig_{name}.toml" for name in ("case1", "case2", "case3")}
 COLORS = {"spc": "C3", "rnc": "C0", "bdc": "C2"}
@@ -46,15 +46,20 @@ def _metrics_row(m) -> dict:
             "max_s_over_rho": None if m.max_s_over_rho is None else np.asarray(m.max_s_over_rho)}
 
 
-def run_case(path: Path, repeats: int = 1, T: float | None = None):
-    """Every controller on one rig case: per-seed metrics and the first seed's trajectories."""
+def run_case(path: Path, repeats: int = 1, T: float | None = None, names=CONTROLLERS, gains=None):
+    """Every controller on one rig case: per-seed metrics and the first seed's trajectories.
+
+    ``gains`` ({name: Gains}) replaces the paper's gains of those controllers.
+    """
     loaded = load(path)
     config = loaded.rig.config
     if T is not None:
         config = dataclasses.replace(config, T=T, window=(min(config.window[0], 0.5 * T), min(config.window[1], T)))
     keys = jnp.stack([jax.random.PRNGKey(loaded.rig.seed + i) for i in range(repeats)])
     out = {}
-    for name, rc in controller_cases(loaded).items():
+    for name, rc in controller_cases(loaded, names).items():
+        if gains and name in gains:
+            rc = dataclasses.replace(rc, core=dataclasses.replace(rc.core, gains=gains[name]))
         metrics = jax.vmap(lambda k, rc=rc: simulate_rig(rc, config, k, save=False).metrics)(keys)
         traj = simulate_rig(rc, config, keys[0]).trajectory
         out[name] = {"metrics": _metrics_row(metrics), "trajectory": traj, "case": rc}

@@ -302,3 +302,15 @@ def test_rig_gradient_check_smoke(tmp_path):
     # the calibrated rig (noise dithers the quantiser): the straight-through derivative follows the
     # cost's trend over a 3 % change of k1
     assert v["the calibrated rig"]["relative_gap"]["0.03"] < 0.1
+
+
+def test_rig_tuning_study_smoke(tmp_path):
+    from experiments import rig_tuning
+
+    res = rig_tuning.run(tmp_path, steps=1, samples=1, val_samples=1, n_held=8, T=0.5, repeats=1, chunk=8)
+    assert (tmp_path / "gains.toml").exists() and (tmp_path / "results.md").exists()
+    for label in ("paper", "tuned"):
+        h = res["held_out"][label]
+        assert h["n"] == 8 and h["finite"] and np.isfinite(h["robust_cost"])
+    assert set(res["unseen_cases"]) == {"case2", "case3"}
+    assert load(CASES / "rig_case1.toml", gains=tmp_path / "gains.toml").controller == "spc"

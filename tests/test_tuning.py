@@ -209,3 +209,19 @@ def test_cli_tunes_on_the_rig_and_refuses_reverse_mode(tmp_path):
     bad = _rig_case(tmp_path / "b" if (tmp_path / "b").mkdir() is None else tmp_path, '[tuning]\ngrad = "rev"\n')
     assert main(["tune", str(bad), "--out", str(tmp_path / "r")]) == 2
     assert not (tmp_path / "r").exists()
+
+
+def test_secant_gradient_is_central_differences_of_the_cost():
+    pr, th = _problem("fwd")
+    loaded = pr.loaded
+    sec = Problem(loaded, pr.param, pr.obj, 2, 0, "secant", secant_h=1e-3)
+    sec.scale = pr.scale
+    (_, _), g = sec.value_and_grad(th)
+    (_, _), g_exact = pr.value_and_grad(th)
+    f = lambda x: float(pr.cost(x)[0])  # noqa: E731
+    e = jnp.zeros_like(th).at[1].set(1e-3)
+    assert float(g[1]) == pytest.approx((f(th + e) - f(th - e)) / 2e-3, rel=1e-9)
+    # on this smooth problem a 1e-3 secant is close to the exact gradient
+    np.testing.assert_allclose(np.asarray(g), np.asarray(g_exact), rtol=2e-2, atol=1e-3 * float(jnp.max(jnp.abs(g_exact))))
+    with pytest.raises(CaseError, match="tuning.secant_h"):
+        Settings(grad="secant", secant_h=0.0)

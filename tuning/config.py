@@ -13,7 +13,9 @@
     samples = 4          # training plants (from [uncertainty]; the nominal plant without it)
     val_samples = 8      # validation plants (seed + 1)
     lr = 0.05            # Adam learning rate (cosine decay to 10 %)
-    grad = "fwd"         # "fwd" (forward mode, default: faster here) or "rev" (checkpointed reverse)
+    grad = "fwd"         # "fwd" (forward mode, default: faster here), "rev" (checkpointed reverse) or
+                         # "secant" (central differences, step secant_h in log gain: the virtual rig)
+    secant_h = 0.03
     bounds = { k1 = [1e3, 1e7] }   # optional box bounds per gain
 """
 
@@ -26,7 +28,7 @@ from .optimize import Settings
 from .parameterisation import Parameterisation
 
 KEYS = set(TERMS) | {"margin", "aggregate", "alpha", "steps", "samples", "val_samples", "lr", "grad", "bounds",
-                     "val_every", "patience"}
+                     "val_every", "patience", "secant_h"}
 
 
 def parse(raw: dict | None, controller: str, *, steps=None, samples=None):
@@ -40,7 +42,7 @@ def parse(raw: dict | None, controller: str, *, steps=None, samples=None):
     kw = {k: raw[k] for k in ("margin", "aggregate", "alpha") if k in raw}
     obj = Objective(**({"weights": {**{"ise": 1.0, "smooth_max": 0.5, "constraint": 10.0}, **weights}}
                        if weights else {}), **kw)
-    sk = {k: raw[k] for k in ("steps", "samples", "val_samples", "lr", "grad", "val_every", "patience") if k in raw}
+    sk = {k: raw[k] for k in ("steps", "samples", "val_samples", "lr", "grad", "val_every", "patience", "secant_h") if k in raw}
     if steps is not None:
         sk["steps"] = steps
     if samples is not None:

@@ -40,6 +40,9 @@ from .objective import Objective, aggregate, breached, per_plant_cost, terms
 from .parameterisation import Parameterisation
 
 
+GRADS = ("fwd", "rev", "secant")
+
+
 @dataclass(frozen=True)
 class Settings:
     steps: int = 30
@@ -50,7 +53,10 @@ class Settings:
     val_every: int = 5
     patience: int = 4
     max_halvings: int = 5
-    grad: str = "fwd"  # "fwd" (jacfwd, the default by measurement: docs/performance.md) or "rev" (checkpointed)
+    grad: str = "fwd"  # "fwd" (jacfwd, the default by measurement: docs/performance.md), "rev" (checkpointed)
+    # or "secant" (central differences of step secant_h in θ: the slope of the cost's trend where
+    # the loop's exact derivatives explode, as on the virtual rig; docs/rig.md)
+    secant_h: float = 0.03
 
     def __post_init__(self):
         for k in ("steps", "samples", "val_samples", "val_every", "patience"):
@@ -59,8 +65,10 @@ class Settings:
                 raise CaseError(f"tuning.{k} = {v!r}: must be a whole number > 0")
         if not self.lr > 0:
             raise CaseError(f"tuning.lr = {self.lr!r}: must be > 0")
-        if self.grad not in ("rev", "fwd"):
-            raise CaseError(f"tuning.grad = {self.grad!r}: must be 'rev' or 'fwd'")
+        if self.grad not in GRADS:
+            raise CaseError(f"tuning.grad = {self.grad!r}: must be one of {', '.join(repr(g) for g in GRADS)}")
+        if isinstance(self.secant_h, bool) or not isinstance(self.secant_h, (int, float)) or not 0 < self.secant_h <= 1:
+            raise CaseError(f"tuning.secant_h = {self.secant_h!r}: must be a number in (0, 1] (a step in log gain)")
 
 
 def _batch(loaded: LoadedCase, n: int, seed_offset: int):
@@ -77,8 +85,8 @@ def _runner(loaded: LoadedCase, config: SimConfig, grad: str):
     """(case, key) -> Metrics: the core simulator, or the virtual rig for a case with [rig]."""
     if loaded.rig is None:
         return lambda cc, _key: simulate(cc, config, save=False).metrics
-    if grad != "fwd":
-        raise CaseError(f"tuning.grad = {grad!r}: on the virtual rig only 'fwd' (forward mode) is available")
+    if grad == "rev":
+        raise CaseError(f"tuning.grad = {grad!r}: the virtual rig has no checkpointed reverse mode; use 'fwd' or 'secant'")
     from phajax.rig import RigCase, simulate_rig
 
     rp, rc = loaded.rig.params, loaded.rig.config
@@ -94,7 +102,7 @@ class Problem:
     """The differentiable cost of θ on a fixed batch of plants."""
 
     def __init__(self, loaded: LoadedCase, param: Parameterisation, obj: Objective, n: int, seed_offset: int,
-                 grad: str = "fwd"):
+                 grad: str = "fwd", secant_h: float = 0.03):
         self.loaded, self.param, self.obj = loaded, param, obj
         cfg = loaded.config
         self.config = SimConfig(**{**cfg.__dict__, "checkpoint": checkpoint_segment(cfg.n_samples) if grad == "rev" else 0})
@@ -123,6 +131,14 @@ class Problem:
         self._cost = jax.jit(cost)
         if grad == "rev":
             self._vg = jax.jit(jax.value_and_grad(cost, has_aux=True))
+        elif grad == "secant":
+            def vg(theta, scale):
+                val, aux = cost(theta, scale)
+                steps = secant_h * jnp.eye(theta.size, dtype=theta.dtype)
+                both = jnp.concatenate([theta + steps, theta - steps])
+                c = jax.vmap(lambda th: cost(th, scale)[0])(both)
+                return (val, aux), (c[: theta.size] - c[theta.size:]) / (2.0 * secant_h)
+            self._vg = jax.jit(vg)
         else:
             def vg(theta, scale):
                 val, aux = cost(theta, scale)
@@ -145,15 +161,15 @@ class Problem:
 _PROBLEMS: dict = {}
 
 
-def problem(loaded, param, obj, n, seed_offset, grad) -> Problem:
+def problem(loaded, param, obj, n, seed_offset, grad, secant_h=0.03) -> Problem:
     """A Problem, reused within a process for the same inputs (so a resumed run does not recompile)."""
     key = (json.dumps(loaded.raw, sort_keys=True, default=str), param.controller,
            tuple(sorted(param.bounds.items())), tuple(sorted(obj.weights.items())), obj.margin, obj.aggregate,
-           obj.alpha, n, seed_offset, grad)
+           obj.alpha, n, seed_offset, grad, secant_h)
     if key not in _PROBLEMS:
         if len(_PROBLEMS) > 8:
             _PROBLEMS.clear()
-        _PROBLEMS[key] = Problem(loaded, param, obj, n, seed_offset, grad)
+        _PROBLEMS[key] = Problem(loaded, param, obj, n, seed_offset, grad, secant_h)
     return _PROBLEMS[key]
 
 
@@ -164,8 +180,8 @@ def _summary(t) -> dict:
 def tune(loaded: LoadedCase, param: Parameterisation, obj: Objective, settings: Settings, out: Path,
          *, resume: bool = False, progress=None) -> dict:
     """Run (or resume) the tuner; writes out/checkpoint.npz and returns the history and best θ."""
-    train = problem(loaded, param, obj, settings.samples, 0, settings.grad)
-    val = problem(loaded, param, obj, settings.val_samples, 1, settings.grad)
+    train = problem(loaded, param, obj, settings.samples, 0, settings.grad, settings.secant_h)
+    val = problem(loaded, param, obj, settings.val_samples, 1, settings.grad, settings.secant_h)
     theta0 = param.from_gains(loaded.case.gains, train.kb, train.e1_0)
     scale = train.set_scale(theta0)
     val.scale = scale
@@ -202,7 +218,8 @@ def tune(loaded: LoadedCase, param: Parameterisation, obj: Objective, settings: 
     t_start = time.perf_counter()
     step = step0
     for step in range(step0 + 1, settings.steps + 1):
-        gnorm = float(jnp.linalg.norm(g))
+        gmax = float(jnp.max(jnp.abs(g)))
+        gnorm = gmax * float(jnp.linalg.norm(g / gmax)) if 0 < gmax < np.inf else gmax  # no overflow
         cur_breach = bool(jnp.any(breached(m)))
         cur_con = float(jnp.mean(t["constraint"]))
         with jax.numpy_dtype_promotion("standard"):  # optax mixes its int32 step count with floats
@@ -217,7 +234,10 @@ def tune(loaded: LoadedCase, param: Parameterisation, obj: Objective, settings: 
                 accepted = True
                 break
             rejected_candidates += 1
-        entry = {"step": step, "cost": float(cost), "terms": _summary(t), "grad_norm": gnorm,
+        # an exploding gradient (the loop's tangents can grow without bound, docs/rig.md) is
+        # recorded as null: JSON has no infinity
+        entry = {"step": step, "cost": float(cost), "terms": _summary(t),
+                 "grad_norm": gnorm if np.isfinite(gnorm) else None,
                  "gains": {k: float(v) for k, v in zip(param.names, param.to_gains(theta, train.kb, train.e1_0))},
                  "breached_candidates": rejected_candidates, "accepted": accepted}
         if accepted:

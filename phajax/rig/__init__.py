@@ -7,7 +7,8 @@
 * :mod:`.sensors`    encoder quantiser, backward-difference velocity, pressure sensors, and the
                      discrete second-order Butterworth filters;
 * :mod:`.loop`       the sampled-data scan: sense → observe → control → hold → integrate;
-* :mod:`.case`       the ``[rig]`` section of a case file.
+* :mod:`.case`       the ``[rig]`` section of a case file;
+* :mod:`.experiment` the paper's Tables 1–3 and the three controllers on one rig case.
 
 A new sensor model is a change to :mod:`.sensors`; a new plant a new right-hand side in
 :mod:`.hydraulics`. The controllers and observers are the core's, unchanged.
