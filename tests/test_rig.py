@@ -271,7 +271,7 @@ def test_bad_rig_input_is_one_line_exit_2_nothing_written(tmp_path, capsys, rig,
 def test_rig_reproduction_smoke(tmp_path):
     from experiments import rig_reproduction
 
-    res = rig_reproduction.main(tmp_path, repeats=2, T=0.6)
+    res = rig_reproduction.main(tmp_path, repeats=2, T=0.3)
     for case in ("case1", "case2", "case3"):
         assert (tmp_path / f"{case}_errors.png").stat().st_size > 0
         rows = res[case]["rows"]
