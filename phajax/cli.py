@@ -225,6 +225,11 @@ def _cmd_tune(args) -> int:
         raise CaseError(f"--samples = {args.samples!r}: must be a whole number > 0")
     loaded = case_mod.parse(raw)
     param, obj, settings = tcfg.parse(raw.get("tuning"), loaded.controller, steps=args.steps, samples=args.samples)
+    if loaded.rig is not None and "grad" not in (raw.get("tuning") or {}):
+        # on the rig the loop's exact derivatives explode over a full run (docs/tuning.md)
+        import dataclasses
+
+        settings = dataclasses.replace(settings, grad="secant")
     param.from_gains(loaded.case.gains, loaded.case.kb, 0.0)  # starting gains valid, before anything is written
     out = Path(args.out)
     bar = Progress(settings.steps, label=f"tune {loaded.controller}", unit="steps")
