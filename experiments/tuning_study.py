@@ -90,6 +90,9 @@ class Config:
     grad: str = "fwd"  # the tuner's gradient: "fwd" (exact, forward mode) or "secant" (tuning.optimize)
     iterates: int = 4  # intermediate iterates of the naive run shown on the Pareto plot
     iterate_plants: int = 1000  # … evaluated on the first this many held-out plants
+    screen: int = 0  # the tuner's screening plants (tuning.optimize.Settings.screen); 0: off
+    promote: int = 2
+    promote_max: int = 16
     ratios: str = ""  # "spc=21.2,rnc=12.6,bdc=14.7": fix the gradient/cost time ratios instead of measuring
     # them (they set each run's step count, hence its cosine schedule: fixing them makes a rerun repeat a run)
 
@@ -229,10 +232,18 @@ def _gains_dict(param, theta, pr) -> dict:
     return {k: float(v) for k, v in zip(g._fields, g)}
 
 
-def steps_for(budget, ratio, samples, val_samples, val_every) -> int:
-    """Optimiser steps that fit the budget if no step is halved (sets the cosine schedule's length)."""
-    per_step = ratio * samples + val_samples / val_every
-    return max(1, int((budget - samples - val_samples - ratio * samples) // per_step))
+def steps_for(budget, ratio, samples, val_samples, val_every, screen=0) -> int:
+    """Optimiser steps that fit the budget if no step is halved and no plant is promoted (sets the
+    cosine schedule's length). A step is one candidate's cost and one gradient."""
+    per_step = (ratio + 1) * samples + (val_samples + screen) / val_every
+    return max(1, int((budget - samples - val_samples - screen - ratio * samples) // per_step))
+
+
+def _settings(cfg: Config, ratio: float) -> Settings:
+    return Settings(steps=steps_for(cfg.budget, ratio, cfg.samples, cfg.val_samples, cfg.val_every, cfg.screen),
+                    samples=cfg.samples, val_samples=cfg.val_samples, lr=cfg.lr, val_every=cfg.val_every,
+                    patience=10 ** 6, grad=cfg.grad, screen=cfg.screen, promote=cfg.promote,
+                    promote_max=cfg.promote_max)
 
 
 def first_reaching(history: list, target: float):
@@ -288,9 +299,7 @@ def run(out: Path, cfg: Config = Config(), *, log=print, cache: Path | None = No
     log(f"gradient/cost time ratio spc: {timing['spc']['ratio']:.2f}")
 
     def settings(ratio):
-        return Settings(steps=steps_for(cfg.budget, ratio, cfg.samples, cfg.val_samples, cfg.val_every),
-                        samples=cfg.samples, val_samples=cfg.val_samples, lr=cfg.lr, val_every=cfg.val_every,
-                        patience=10 ** 6, grad=cfg.grad)
+        return _settings(cfg, ratio)
 
     runs = {}
     t0 = time.perf_counter()
@@ -593,9 +602,7 @@ def claim_only(out: Path, cfg: Config = Config(), *, log=print, cache: Path | No
     train.scale = dict(scale)
     theta0 = p.from_gains(lc_naive.case.gains, train.kb, train.e1_0)
     timing = bl.grad_ratio(train, theta0)
-    s = Settings(steps=steps_for(cfg.budget, timing["ratio"], cfg.samples, cfg.val_samples, cfg.val_every),
-                 samples=cfg.samples, val_samples=cfg.val_samples, lr=cfg.lr, val_every=cfg.val_every, patience=10 ** 6,
-                 grad=cfg.grad)
+    s = _settings(cfg, timing["ratio"])
     t0 = time.perf_counter()
     run_ = bl.gradient(lc_naive, p, obj, s, out / "runs" / "spc_naive", budget_sims=cfg.budget, scale=scale,
                        ratio=timing["ratio"])

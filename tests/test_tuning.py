@@ -12,6 +12,7 @@ from phajax.cli import main
 from phajax.conditions import condition_38
 from tuning import config as tcfg
 from tuning.objective import Objective
+from tuning import optimize
 from tuning.optimize import Problem, Settings, tune
 from tuning.parameterisation import Parameterisation
 
@@ -84,16 +85,81 @@ def test_a_breached_candidate_gets_a_finite_cost_and_gradient():
     assert np.all(np.isfinite(np.asarray(g))) and np.linalg.norm(np.asarray(g)) > 0
 
 
+class _Count:
+    """Counts evaluations by (role, kind) through tuning.optimize.OBSERVERS."""
+
+    def __init__(self):
+        self.n = {}
+
+    def __call__(self, pr, kind, theta, out):
+        self.n[(pr.role, kind)] = self.n.get((pr.role, kind), 0) + 1
+
+    def __enter__(self):
+        optimize.OBSERVERS.append(self)
+        return self
+
+    def __exit__(self, *exc):
+        optimize.OBSERVERS.remove(self)
+
+
 def test_tuner_lowers_the_cost_and_never_accepts_a_breach(tmp_path):
     lc = parse({**SHORT, "controller": {"kind": "spc"}})
     s = Settings(steps=4, samples=2, val_samples=2, val_every=2, lr=0.1)
-    r = tune(lc, Parameterisation("spc"), Objective(), s, tmp_path)
+    with _Count() as count:
+        r = tune(lc, Parameterisation("spc"), Objective(), s, tmp_path)
     h = [e for e in r["history"] if "cost" in e]
     assert h[-1]["cost"] < h[0]["cost"]
+    # a candidate is judged by its cost; only the start and each accepted step pay for a gradient
+    n_acc = sum(e["accepted"] for e in h)
+    assert count.n[(0, "vg")] == 1 + n_acc
+    assert count.n[(0, "cost")] == n_acc + sum(e["breached_candidates"] for e in h)
     assert r["best_val"] < r["history"][0]["val_cost"]
     pr = r["train"]
     _, (_, m) = pr.cost(r["best_theta"])
     assert not bool(jnp.any(m.barrier_breached)) and not bool(jnp.any(m.violated))
+
+
+def test_a_step_whose_every_candidate_breaches_ends_the_run(tmp_path):
+    lc = parse({**SHORT, "controller": {"kind": "spc"}})
+    s = Settings(steps=5, samples=2, val_samples=2, val_every=5, lr=30.0, max_halvings=1)  # steps of e^30, e^15
+    with _Count() as count:
+        r = tune(lc, Parameterisation("spc"), Objective(), s, tmp_path)
+    last = r["history"][-1]
+    assert r["stopped"] == last["stopped"] == "stuck" and last["step"] == 1
+    assert last["breached_candidates"] == 2 and not last["accepted"]
+    assert count.n[(0, "vg")] == 1 and count.n[(0, "cost")] == 2  # the rejected candidates cost no gradient
+    assert "val_cost" in last and r["best_step"] == 0  # the last iterate (the start) is validated
+
+
+def test_screening_promotes_risky_plants_and_resumes_the_same(tmp_path):
+    base = {**SHORT, "sim": {"T": 0.1, "window": [0.0, 0.1]}, "controller": {"kind": "spc"}}
+    lc = parse(base)
+    obj = Objective(margin=0.02)  # so that every screening plant counts as near the bounds
+    s = Settings(steps=3, samples=2, val_samples=2, val_every=1, lr=0.1, screen=6, promote=2, promote_max=3)
+    p = Parameterisation("spc")
+    full = tune(lc, p, obj, s, tmp_path / "a")
+    promoted = [tuple(pi) for e in full["history"] for pi in e.get("promoted", [])]
+    assert len(promoted) == 3 and all(o == 2 for o, _ in promoted) and len(set(promoted)) == 3
+    assert full["train"].members == ((0, 0), (0, 1), *promoted)
+    # a promoted plant is the screening batch's own plant (same seed + 2, same index)
+    scr = full["screen"]
+    for o, i in promoted:
+        j = full["train"].members.index((o, i))
+        np.testing.assert_array_equal(np.asarray(full["train"].batch.plant.m)[j], np.asarray(scr.batch.plant.m)[i])
+    # every accepted iterate after a promotion is feasible on the grown batch
+    _, (_, m) = full["train"].cost(full["theta"])
+    assert not bool(jnp.any(m.barrier_breached)) and not bool(jnp.any(m.violated))
+
+    def killer(step, *a):
+        if step == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        tune(lc, p, obj, s, tmp_path / "b", progress=killer)
+    resumed = tune(lc, p, obj, s, tmp_path / "b", resume=True)
+    assert resumed["train"].members == full["train"].members
+    np.testing.assert_array_equal(np.asarray(full["best_theta"]), np.asarray(resumed["best_theta"]))
+    assert [e.get("cost") for e in full["history"]] == [e.get("cost") for e in resumed["history"]]
 
 
 def test_resume_after_a_kill_ends_in_the_same_gains(tmp_path, monkeypatch):
@@ -119,6 +185,8 @@ def test_resume_after_a_kill_ends_in_the_same_gains(tmp_path, monkeypatch):
     ({"ise": -1.0}, "tuning.ise"),
     ({"wobble": 1.0}, "tuning.wobble"),
     ({"steps": 0}, "tuning.steps"),
+    ({"screen": -1}, "tuning.screen"),
+    ({"promote": 0}, "tuning.promote"),
     ({"aggregate": "median"}, "tuning.aggregate"),
     ({"ise": 0.0, "smooth_max": 0.0}, "tuning"),
     ({"bounds": {"k9": [1, 2]}}, "tuning.bounds.k9"),

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from tuning import baselines as bl
+from tuning import optimize
 from tuning.health import fd_check
 from tuning.optimize import Settings, problem
 from tuning.parameterisation import Parameterisation
@@ -73,13 +74,14 @@ def test_gradient_tuner_history_counts_gradients_candidates_and_validation(tiny,
     _check_history(r, None)
     hist = r["tuner_history"]
     steps = [e for e in hist if e["step"] > 0]
-    # per step: every candidate simulated with its gradient, plus one validation run of 2 plants
-    n_vg = 1 + sum(e["breached_candidates"] + (1 if e["accepted"] else 0) for e in steps)
+    # per step: every candidate's cost, the accepted one's gradient, and one validation run of 2 plants
+    n_acc = sum(e["accepted"] for e in steps)
+    n_cost = n_acc + sum(e["breached_candidates"] for e in steps)
     n_val = 1 + sum("val_cost" in e for e in steps)
-    assert r["sims"] == pytest.approx(n_vg * ratio * 2 + n_val * 2)
+    assert r["sims"] == pytest.approx((1 + n_acc) * ratio * 2 + n_cost * 2 + n_val * 2)
     start = next(row["cost"] for row in r["history"] if row["cost"] is not None)  # after the validation of θ0
     assert r["best_cost"] < start and r["stopped"] is None
-    assert "value_and_grad" not in pr.__dict__  # the recording is removed afterwards
+    assert "set_scale" not in pr.__dict__ and not optimize.OBSERVERS  # the recording is removed afterwards
 
 
 def test_gradient_tuner_stops_at_the_budget(tiny, tmp_path):

@@ -9,9 +9,9 @@ gradient tuner itself (:func:`tuning.optimize.tune`, unchanged) and records what
 (``Problem.value_and_grad``) counts as ``ratio``·S, where ``ratio`` is the measured wall time of
 one value-and-gradient over one cost on the same batch in the same process
 (:func:`grad_ratio`; forward mode over 6 SPC parameters is several forward runs, not one). The
-gradient tuner's count includes every candidate it simulates (each candidate step, accepted or
-halved, is a value-and-gradient in :func:`tune`), the normalisation run and every validation
-run (V plants each). Compilation is done before the clock starts and is not counted.
+gradient tuner's count includes every evaluation it makes: each candidate step (a cost; the
+accepted one also a value-and-gradient), the normalisation run, every validation run (V plants
+each) and, with screening, every screening run. Compilation is done before the clock starts and is not counted.
 
 **Best so far.** Every method is judged by the same rule as the gradient tuner's acceptance: the
 lowest training cost among evaluated θ whose training plants all stay inside kb, do not breach
@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .objective import breached
+from . import optimize
 from .optimize import Problem, Settings, problem, tune
 
 INFEASIBLE = 1e6  # added to a breaching candidate's cost for CMA-ES's ranking (not to what is reported)
@@ -166,55 +167,47 @@ class _Stop(Exception):
 
 
 @contextmanager
-def _recorded(train: Problem, val: Problem, rec: Recorder, ratio: float, scale):
-    """Route ``train``'s and ``val``'s evaluations through ``rec`` (instance attributes shadow the
-    methods; removed on exit). With ``scale``, the normalisation is fixed to it instead of the start's."""
-    orig = {"cost": train.cost, "vg": train.value_and_grad, "val": val.cost, "scale": train.set_scale}
+def _recorded(train: Problem, rec: Recorder, ratio: float, scale):
+    """Count every Problem's evaluations in ``rec`` (through ``optimize.OBSERVERS``); training
+    evaluations also enter the best-so-far. With ``scale``, ``train``'s normalisation is fixed to it
+    instead of the start's."""
 
-    def vg(theta):
-        out = _block(orig["vg"](theta))
-        (c, (_, m)), _ = out
-        rec.add(ratio * train.n, theta, c, _feasible(m))
-        return out
+    def seen(pr, kind, theta, out):
+        _block(out)
+        if kind == "scale":
+            rec.add(pr.n)
+            return
+        c, (_, m) = out[0] if kind == "vg" else out
+        sims = (ratio if kind == "vg" else 1.0) * pr.n
+        if pr.role == 0:
+            rec.add(sims, theta, c, _feasible(m))
+        else:
+            rec.add(sims)
 
-    def tcost(theta):
-        out = _block(orig["cost"](theta))
-        rec.add(train.n, theta, out[0], _feasible(out[1][1]))
-        return out
+    if scale is not None:
+        def fixed(theta):
+            train.scale = dict(scale)
+            return train.scale
 
-    def vcost(theta):
-        out = _block(orig["val"](theta))
-        rec.add(val.n)
-        return out
-
-    def set_scale(theta):
-        if scale is None:
-            s = orig["scale"](theta)
-            rec.add(train.n)
-            return s
-        train.scale = dict(scale)
-        return train.scale
-
-    train.value_and_grad, train.cost, val.cost, train.set_scale = vg, tcost, vcost, set_scale
+        train.set_scale = fixed
+    optimize.OBSERVERS.append(seen)
     try:
         yield
     finally:
-        for obj, names in ((train, ("value_and_grad", "cost", "set_scale")), (val, ("cost",))):
-            for n in names:
-                obj.__dict__.pop(n, None)
+        optimize.OBSERVERS.remove(seen)
+        train.__dict__.pop("set_scale", None)
 
 
 def gradient(loaded, param, obj, settings: Settings, out: Path, *, budget_sims: float | None = None,
-             scale: dict | None = None, ratio: float | None = None, stop_when_stuck: bool = True) -> dict:
+             scale: dict | None = None, ratio: float | None = None) -> dict:
     """:func:`tuning.optimize.tune` with the accounting above.
 
     It stops after the last step that fits in ``budget_sims`` (a step costs at least one gradient);
     the result is then read from the tuner's checkpoint after that step, as a resumed run would
-    see it. With ``stop_when_stuck`` it also stops after a step whose every candidate was rejected:
-    ``tune`` then keeps θ and the optimiser state, so the next step retries the identical update
-    and is rejected again (deterministically), and the rest of the budget would buy nothing.
-    ``scale`` fixes the objective's normalisation (so runs from different starts minimise the same
-    function); ``ratio`` defaults to :func:`grad_ratio` measured here on the training batch.
+    see it. ``tune`` itself stops at a step whose every candidate was rejected (``stopped =
+    "stuck"``). ``scale`` fixes the objective's normalisation (so runs from different starts
+    minimise the same function); ``ratio`` defaults to :func:`grad_ratio` measured here on the
+    training batch.
     """
     train = problem(loaded, param, obj, settings.samples, 0, settings.grad, settings.secant_h)  # tune()'s own
     val = problem(loaded, param, obj, settings.val_samples, 1, settings.grad, settings.secant_h)
@@ -229,33 +222,26 @@ def gradient(loaded, param, obj, settings: Settings, out: Path, *, budget_sims: 
     _block(val.cost(theta0))
     rec = Recorder()
     out = Path(out)
-
-    last = {"cost": None}
     stopped = None
 
     def stop(step, cost, con, gnorm):
         nonlocal stopped
-        if last["cost"] is None:  # the cost at the start: the first training evaluation recorded
-            last["cost"] = next(r["cost"] for r in rec.rows if r["cost"] is not None)
-        if stop_when_stuck and cost == last["cost"]:
-            stopped = "stuck"  # the step was rejected (θ and the cost unchanged, bit for bit)
-            raise _Stop
-        last["cost"] = cost
         if budget_sims is not None and rec.sims + timing["ratio"] * train.n > budget_sims:
             stopped = "budget"
             raise _Stop
 
-    with _recorded(train, val, rec, timing["ratio"], scale):
+    with _recorded(train, rec, timing["ratio"], scale):
         rec.start()
         try:
             res = tune(loaded, param, obj, settings, out, progress=stop)
+            stopped = res["stopped"]
         except _Stop:
             res = _from_checkpoint(out / "checkpoint.npz")
             last_entry = res["history"][-1]
             if "val_cost" not in last_entry:  # validate the last iterate, as tune() does at its last step
                 vc, (_, vm) = val.cost(jnp.asarray(res["theta"]))
                 nb = int(np.sum(np.asarray(breached(vm))))
-                best_nb = next((e["val_breached"] for e in res["history"]
+                best_nb = next((e["val_breached"] + e.get("screen_breached", 0) for e in res["history"]
                                 if e["step"] == res["best_step"] and "val_breached" in e), 0)
                 if (nb, float(vc)) < (best_nb, res["best_val"]):
                     res.update(best_theta=res["theta"], best_val=float(vc), best_step=last_entry["step"])

@@ -16,6 +16,10 @@
     grad = "fwd"         # "fwd" (forward mode, default: faster here), "rev" (checkpointed reverse) or
                          # "secant" (central differences, step secant_h in log gain: the virtual rig)
     secant_h = 0.03
+    screen = 0           # screening plants (seed + 2) checked at each validation; 0: off
+    promote = 2          # of them, the riskiest that do not breach join the training batch (per validation)
+    promote_max = 16     # promoted plants in all
+    max_halvings = 5     # candidate step halvings before a step is rejected (a rejected step ends the run)
     bounds = { k1 = [1e3, 1e7] }   # optional box bounds per gain
 """
 
@@ -28,7 +32,8 @@ from .optimize import Settings
 from .parameterisation import Parameterisation
 
 KEYS = set(TERMS) | {"margin", "aggregate", "alpha", "steps", "samples", "val_samples", "lr", "grad", "bounds",
-                     "val_every", "patience", "secant_h"}
+                     "val_every", "patience", "secant_h",
+                     "screen", "promote", "promote_max", "max_halvings"}
 
 
 def parse(raw: dict | None, controller: str, *, steps=None, samples=None):
@@ -42,7 +47,8 @@ def parse(raw: dict | None, controller: str, *, steps=None, samples=None):
     kw = {k: raw[k] for k in ("margin", "aggregate", "alpha") if k in raw}
     obj = Objective(**({"weights": {**{"ise": 1.0, "smooth_max": 0.5, "constraint": 10.0}, **weights}}
                        if weights else {}), **kw)
-    sk = {k: raw[k] for k in ("steps", "samples", "val_samples", "lr", "grad", "val_every", "patience", "secant_h") if k in raw}
+    sk = {k: raw[k] for k in ("steps", "samples", "val_samples", "lr", "grad", "val_every", "patience", "secant_h",
+                              "screen", "promote", "promote_max", "max_halvings") if k in raw}
     if steps is not None:
         sk["steps"] = steps
     if samples is not None:

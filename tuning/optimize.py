@@ -8,13 +8,23 @@ One run:
   both are the nominal plant;
 * Adam with gradient clipping and a cosine learning-rate decay (optax), on θ of
   :mod:`tuning.parameterisation`;
-* every candidate step is checked on the training batch: if any plant leaves kb, breaches the
-  barrier or goes non-finite, the step is halved (up to ``max_halvings`` times) and otherwise
-  rejected, so an accepted iterate never breaches on the training batch (if the *start* breaches,
-  a candidate is accepted when it lowers the constraint term);
+* every candidate step is checked on the training batch, by its cost alone (one simulation per
+  plant; the gradient is computed only at the candidate that is accepted): if any plant leaves kb,
+  breaches the barrier or goes non-finite, the step is halved (up to ``max_halvings`` times), so an
+  accepted iterate never breaches on the training batch (if the *start* breaches, a candidate is
+  accepted when it lowers the constraint term). A step whose every candidate is rejected ends the
+  run (``stopped = "stuck"``): θ and the optimiser state are unchanged, so the next step would
+  retry the identical update;
 * validation every ``val_every`` steps; the result is the validated iterate with the fewest
   validation plants breaching, then the lowest validation cost; early stop after ``patience``
   validations without improvement;
+* optional **screening** (``screen`` > 0): at each validation, the iterate is also simulated on a
+  larger screening batch (indices 0…screen−1 of seed + 2, cost only), and up to ``promote`` of its
+  plants that come closest to kb or to the barrier without breaching (max(‖e1/kb‖_p, ‖s/ρ‖_p) ≥
+  margin) join the training batch for the rest of the run, at most ``promote_max`` in all. The
+  training batch grows where the uncertainty's tail is, so that the acceptance rule guards it;
+  the current iterate stays feasible on the grown batch. Screening breaches count with the
+  validation breaches when the result is picked;
 * the whole state is checkpointed atomically after every step, so ``resume`` continues a killed
   run and ends with the same gains as an uninterrupted one.
 """
@@ -57,9 +67,16 @@ class Settings:
     # or "secant" (central differences of step secant_h in θ: the slope of the cost's trend where
     # the loop's exact derivatives explode, as on the virtual rig; docs/rig.md)
     secant_h: float = 0.03
+    screen: int = 0  # screening plants (seed + 2); 0: no screening
+    promote: int = 2  # screening plants promoted into the training batch per validation, at most
+    promote_max: int = 16  # promoted plants in all, at most
 
     def __post_init__(self):
-        for k in ("steps", "samples", "val_samples", "val_every", "patience"):
+        for k in ("screen", "max_halvings"):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise CaseError(f"tuning.{k} = {v!r}: must be a whole number >= 0")
+        for k in ("steps", "samples", "val_samples", "val_every", "patience", "promote", "promote_max"):
             v = getattr(self, k)
             if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
                 raise CaseError(f"tuning.{k} = {v!r}: must be a whole number > 0")
@@ -71,14 +88,29 @@ class Settings:
             raise CaseError(f"tuning.secant_h = {self.secant_h!r}: must be a number in (0, 1] (a step in log gain)")
 
 
-def _batch(loaded: LoadedCase, n: int, seed_offset: int):
-    if not loaded.uncertainty or not (set(loaded.uncertainty) - {"seed", "method"}):
+def _uncertain(loaded: LoadedCase) -> bool:
+    return bool(loaded.uncertainty) and bool(set(loaded.uncertainty) - {"seed", "method"})
+
+
+def _members(n: int, seed_offset: int, extra=()) -> tuple:
+    """The batch's plants as (seed offset, index) pairs: indices 0…n−1 of seed + seed_offset, then ``extra``."""
+    return tuple((seed_offset, i) for i in range(n)) + tuple((int(o), int(i)) for o, i in extra)
+
+
+def _batch(loaded: LoadedCase, members: tuple):
+    if not _uncertain(loaded):
         one = jax.tree.map(lambda x: jnp.asarray(x)[None], loaded.case)
         return one, jax.tree.map(lambda _: 0, loaded.case), 1
     spec = unc.parse(loaded.uncertainty, loaded.case)
-    spec = unc.Spec(spec.dists, spec.seed + seed_offset, "random")
-    b = unc.apply(loaded.case, unc.draw(spec, np.arange(n), n))
-    return b.case, b.in_axes, n
+    parts = []
+    for off in sorted({o for o, _ in members}):
+        idx = np.asarray([i for o, i in members if o == off])
+        parts.append((off, idx, unc.draw(unc.Spec(spec.dists, spec.seed + off, "random"), idx, len(idx))))
+    # in the order of ``members`` (a random design's sample depends only on its seed and index)
+    pos = {(off, int(i)): (k, j) for k, (off, idx, _) in enumerate(parts) for j, i in enumerate(idx)}
+    values = {key: np.asarray([parts[pos[m][0]][2][key][pos[m][1]] for m in members]) for key in parts[0][2]}
+    b = unc.apply(loaded.case, values)
+    return b.case, b.in_axes, len(members)
 
 
 def _runner(loaded: LoadedCase, config: SimConfig, grad: str):
@@ -93,24 +125,25 @@ def _runner(loaded: LoadedCase, config: SimConfig, grad: str):
     return lambda cc, key: simulate_rig(RigCase(cc, rp), rc, key, save=False).metrics
 
 
-def _keys(loaded: LoadedCase, n: int, seed_offset: int):
+def _keys(loaded: LoadedCase, members: tuple):
     seed = 0 if loaded.rig is None else loaded.rig.seed
-    return jnp.stack([jax.random.PRNGKey(seed + 100_003 * seed_offset + i) for i in range(n)])
+    return jnp.stack([jax.random.PRNGKey(seed + 100_003 * off + i) for off, i in members])
 
 
 class Problem:
     """The differentiable cost of θ on a fixed batch of plants."""
 
     def __init__(self, loaded: LoadedCase, param: Parameterisation, obj: Objective, n: int, seed_offset: int,
-                 grad: str = "fwd", secant_h: float = 0.03):
+                 grad: str = "fwd", secant_h: float = 0.03, extra: tuple = ()):
         self.loaded, self.param, self.obj = loaded, param, obj
         cfg = loaded.config
         self.config = SimConfig(**{**cfg.__dict__, "checkpoint": checkpoint_segment(cfg.n_samples) if grad == "rev" else 0})
-        self.batch, self.axes, self.n = _batch(loaded, n, seed_offset)
+        self.members = _members(n, seed_offset, extra) if _uncertain(loaded) else ((seed_offset, 0),)
+        self.batch, self.axes, self.n = _batch(loaded, self.members)
         run = _runner(loaded, self.config, grad)
         # the noise seeds of a rig case, fixed per plant for the run (common random numbers);
         # the validation batch's are disjoint from the training batch's
-        self.keys = _keys(loaded, self.n, seed_offset)
+        self.keys = _keys(loaded, self.members)
         c = loaded.case
         self.kb = c.kb
         self.e1_0 = c.x0.x1 - c.reference(jnp.asarray(0.0)).yd
@@ -146,30 +179,47 @@ class Problem:
                 return (val, aux), g
             self._vg = jax.jit(vg)
 
+    @property
+    def role(self) -> int:
+        """The seed offset of the batch's first plant: 0 training, 1 validation, 2 screening."""
+        return self.members[0][0]
+
+    def _seen(self, kind, theta, out):
+        for f in OBSERVERS:
+            f(self, kind, theta, out)
+        return out
+
     def set_scale(self, theta):
-        _, (t, _) = self._cost(theta, {k: 1.0 for k in ("ise", "itae", "smooth_max", "effort")})
+        out = self._cost(theta, {k: 1.0 for k in ("ise", "itae", "smooth_max", "effort")})
+        t = self._seen("scale", theta, out)[1][0]
         self.scale = {k: float(jnp.maximum(jnp.mean(t[k]), 1e-30)) for k in ("ise", "itae", "smooth_max", "effort")}
         return self.scale
 
     def value_and_grad(self, theta):
-        return self._vg(theta, self.scale)
+        return self._seen("vg", theta, self._vg(theta, self.scale))
 
     def cost(self, theta):
-        return self._cost(theta, self.scale)
+        return self._seen("cost", theta, self._cost(theta, self.scale))
+
+
+# callables f(problem, kind, theta, out), kind in ("cost", "vg", "scale"), told of every evaluation
+# of every Problem: tuning.baselines counts simulations through this
+OBSERVERS: list = []
 
 
 _PROBLEMS: dict = {}
 
 
-def problem(loaded, param, obj, n, seed_offset, grad, secant_h=0.03) -> Problem:
+def problem(loaded, param, obj, n, seed_offset, grad, secant_h=0.03, extra=()) -> Problem:
     """A Problem, reused within a process for the same inputs (so a resumed run does not recompile)."""
+    extra = tuple((int(o), int(i)) for o, i in extra)
     key = (json.dumps(loaded.raw, sort_keys=True, default=str), param.controller,
            tuple(sorted(param.bounds.items())), tuple(sorted(obj.weights.items())), obj.margin, obj.aggregate,
-           obj.alpha, n, seed_offset, grad, secant_h)
+           obj.alpha, n, seed_offset, grad, secant_h, extra)
     if key not in _PROBLEMS:
         if len(_PROBLEMS) > 8:
             _PROBLEMS.clear()
-        _PROBLEMS[key] = Problem(loaded, param, obj, n, seed_offset, grad, secant_h)
+        _PROBLEMS[key] = Problem(loaded, param, obj, n, seed_offset, grad, secant_h, extra)
     return _PROBLEMS[key]
 
 
@@ -177,20 +227,41 @@ def _summary(t) -> dict:
     return {k: float(jnp.mean(v)) for k, v in t.items()}
 
 
+def _risk(m):
+    """Per plant: how close the run came to kb or the barrier (the constraint's smooth ratios)."""
+    r = m.soft_e1_ratio
+    if m.soft_s_ratio is not None:
+        r = jnp.maximum(r, m.soft_s_ratio)
+    return r
+
+
+def _promote(screen_m, margin: float, taken: set, k: int) -> list:
+    """Up to ``k`` screening plants, riskiest first, with risk >= margin, that do not breach."""
+    risk = np.asarray(_risk(screen_m))
+    ok = ~np.asarray(breached(screen_m)) & (risk >= margin)
+    order = [int(i) for i in np.argsort(-risk, kind="stable") if ok[i] and int(i) not in taken]
+    return order[:k]
+
+
 def tune(loaded: LoadedCase, param: Parameterisation, obj: Objective, settings: Settings, out: Path,
          *, resume: bool = False, progress=None) -> dict:
     """Run (or resume) the tuner; writes out/checkpoint.npz and returns the history and best θ."""
-    train = problem(loaded, param, obj, settings.samples, 0, settings.grad, settings.secant_h)
-    val = problem(loaded, param, obj, settings.val_samples, 1, settings.grad, settings.secant_h)
+    mk = lambda n, off, extra=(): problem(loaded, param, obj, n, off, settings.grad, settings.secant_h, extra)
+    train = mk(settings.samples, 0)
+    val = mk(settings.val_samples, 1)
+    screen = mk(settings.screen, 2) if settings.screen and _uncertain(loaded) else None
     theta0 = param.from_gains(loaded.case.gains, train.kb, train.e1_0)
     scale = train.set_scale(theta0)
     val.scale = scale
+    if screen is not None:
+        screen.scale = scale
     sched = optax.cosine_decay_schedule(settings.lr, settings.steps, alpha=0.1)
     opt = optax.chain(optax.clip_by_global_norm(settings.clip), optax.adam(sched))
     ckpt = Path(out) / "checkpoint.npz"
     meta = json.dumps({"controller": param.controller, "settings": settings.__dict__, "raw": loaded.raw,
                        "weights": obj.weights, "margin": obj.margin, "aggregate": obj.aggregate}, sort_keys=True,
                       default=str)
+    stopped = None
     if resume and ckpt.exists():
         z = np.load(ckpt, allow_pickle=False)
         if str(z["meta"]) != meta:
@@ -203,6 +274,7 @@ def tune(loaded: LoadedCase, param: Parameterisation, obj: Objective, settings: 
         history = json.loads(str(z["history"]))
         best = (float(z["best_val"]), jnp.asarray(z["best_theta"]), int(z["best_step"]))
         since_best = int(z["since_best"])
+        stopped = str(z["stopped"]) or None
     else:
         with jax.numpy_dtype_promotion("standard"):
             opt_state = opt.init(theta0)
@@ -210,14 +282,28 @@ def tune(loaded: LoadedCase, param: Parameterisation, obj: Objective, settings: 
         v0, (tv, vm0) = val.cost(theta0)
         best = (float(v0), theta0, 0)
         since_best = 0
-        history.append({"step": 0, "val_cost": float(v0), "val_terms": _summary(tv),
-                        "val_breached": int(jnp.sum(breached(vm0)))})
+        entry = {"step": 0, "val_cost": float(v0), "val_terms": _summary(tv), "val_breached": int(jnp.sum(breached(vm0)))}
+        if screen is not None:
+            _, (_, sm0) = screen.cost(theta0)
+            entry.update(screen_breached=int(jnp.sum(breached(sm0))),
+                         promoted=[[2, i] for i in _promote(sm0, obj.margin, set(), settings.promote)])
+        history.append(entry)
+    # the promoted plants so far, replayed from the history (so a resumed run rebuilds its batch)
+    extra = [tuple(pi) for e in history for pi in e.get("promoted", [])]
+    if extra:
+        train = mk(settings.samples, 0, extra)
+        train.scale = scale
 
-    best_breach = min([e["val_breached"] for e in history if e.get("step") == best[2] and "val_breached" in e] or [0])
+    def _breaches(e):
+        return e.get("val_breached", 0) + e.get("screen_breached", 0)
+
+    best_breach = min([_breaches(e) for e in history if e.get("step") == best[2] and "val_breached" in e] or [0])
     (cost, (t, m)), g = train.value_and_grad(theta)
     t_start = time.perf_counter()
     step = step0
     for step in range(step0 + 1, settings.steps + 1):
+        if stopped:
+            break
         gmax = float(jnp.max(jnp.abs(g)))
         gnorm = gmax * float(jnp.linalg.norm(g / gmax)) if 0 < gmax < np.inf else gmax  # no overflow
         cur_breach = bool(jnp.any(breached(m)))
@@ -227,12 +313,13 @@ def tune(loaded: LoadedCase, param: Parameterisation, obj: Objective, settings: 
         accepted, rejected_candidates = False, 0
         for h in range(settings.max_halvings + 1):
             cand = theta + (0.5 ** h) * updates
-            (c_cost, (c_t, c_m)), c_g = train.value_and_grad(cand)
-            ok_finite = bool(jnp.isfinite(c_cost)) and bool(jnp.all(jnp.isfinite(c_g)))
-            c_breach = bool(jnp.any(breached(c_m)))
-            if ok_finite and (not c_breach or (cur_breach and float(jnp.mean(c_t["constraint"])) < cur_con)):
-                accepted = True
-                break
+            # the cost first (one simulation per plant); the gradient only for a candidate that passes
+            c_cost, (c_t, c_m) = train.cost(cand)
+            if _acceptable(c_cost, c_t, c_m, cur_breach, cur_con):
+                (c_cost, (c_t, c_m)), c_g = train.value_and_grad(cand)
+                if _acceptable(c_cost, c_t, c_m, cur_breach, cur_con) and bool(jnp.all(jnp.isfinite(c_g))):
+                    accepted = True
+                    break
             rejected_candidates += 1
         # an exploding gradient (the loop's tangents can grow without bound, docs/rig.md) is
         # recorded as null: JSON has no infinity
@@ -243,29 +330,55 @@ def tune(loaded: LoadedCase, param: Parameterisation, obj: Objective, settings: 
         if accepted:
             theta, opt_state = cand, new_opt
             cost, t, m, g = c_cost, c_t, c_m, c_g
-        if step % settings.val_every == 0 or step == settings.steps:
+        else:
+            # θ and the optimiser state are unchanged: the next step would retry the identical update
+            stopped = entry["stopped"] = "stuck"
+        if step % settings.val_every == 0 or step == settings.steps or stopped:
             vc, (vt, vm) = val.cost(theta)
             entry.update({"val_cost": float(vc), "val_terms": _summary(vt), "val_breached": int(jnp.sum(breached(vm)))})
-            n_breach = int(jnp.sum(breached(vm)))
-            # best: fewest validation plants breaching, then the lowest validation cost
+            if screen is not None:
+                _, (_, sm) = screen.cost(theta)
+                entry["screen_breached"] = int(jnp.sum(breached(sm)))
+            n_breach = _breaches(entry)
+            # best: fewest validation (and screening) plants breaching, then the lowest validation cost
             if (n_breach, float(vc)) < (best_breach, best[0]):
                 best, since_best, best_breach = (float(vc), theta, step), 0, n_breach
             else:
                 since_best += 1
+            if screen is not None and not stopped and len(extra) < settings.promote_max:
+                taken = {i for o, i in extra if o == 2}
+                k = min(settings.promote, settings.promote_max - len(extra))
+                new = [(2, i) for i in _promote(sm, obj.margin, taken, k)]
+                if new:
+                    entry["promoted"] = [list(pi) for pi in new]
+                    extra = extra + new
+                    train = mk(settings.samples, 0, extra)
+                    train.scale = scale
+                    (cost, (t, m)), g = train.value_and_grad(theta)
+        if since_best >= settings.patience and not stopped:
+            stopped = entry["stopped"] = "patience"
         history.append(entry)
-        _save(ckpt, theta, opt_state, step, history, best, since_best, meta)
+        _save(ckpt, theta, opt_state, step, history, best, since_best, meta, stopped)
         if progress is not None:
             progress(step, float(cost), float(jnp.mean(t["constraint"])), gnorm)
-        if since_best >= settings.patience:
-            break
     return {"history": history, "best_theta": best[1], "best_val": best[0], "best_step": best[2],
-            "theta0": theta0, "scale": scale, "wall_s": time.perf_counter() - t_start, "last_step": step,
-            "train": train, "val": val}
+            "theta": theta, "theta0": theta0, "scale": scale, "wall_s": time.perf_counter() - t_start, "last_step": step,
+            "stopped": stopped, "train": train, "val": val, "screen": screen}
 
 
-def _save(path, theta, opt_state, step, history, best, since_best, meta):
+def _acceptable(c_cost, c_t, c_m, cur_breach: bool, cur_con: float) -> bool:
+    """A candidate is finite and breaches no training plant (or, from a breached start, lowers the constraint)."""
+    if not bool(jnp.isfinite(c_cost)):
+        return False
+    if not bool(jnp.any(breached(c_m))):
+        return True
+    return cur_breach and float(jnp.mean(c_t["constraint"])) < cur_con
+
+
+def _save(path, theta, opt_state, step, history, best, since_best, meta, stopped=None):
     leaves = jax.tree.leaves(opt_state)
     arrays = {"theta": np.asarray(theta), "step": np.asarray(step), "history": np.asarray(json.dumps(history)),
+              "stopped": np.asarray(stopped or ""),
               "best_val": np.asarray(best[0]), "best_theta": np.asarray(best[1]), "best_step": np.asarray(best[2]),
               "since_best": np.asarray(since_best), "meta": np.asarray(meta), "n_opt": np.asarray(len(leaves))}
     arrays.update({f"opt_{i}": np.asarray(leaf) for i, leaf in enumerate(leaves)})
