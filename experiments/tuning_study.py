@@ -93,6 +93,8 @@ class Config:
     screen: int = 0  # the tuner's screening plants (tuning.optimize.Settings.screen); 0: off
     promote: int = 2
     promote_max: int = 16
+    promote_above: float = -1.0  # < 0: the objective's margin
+    breached: str = "constraint"  # the tuner's rule from a breached iterate (tuning.optimize.Settings.breached)
     ratios: str = ""  # "spc=21.2,rnc=12.6,bdc=14.7": fix the gradient/cost time ratios instead of measuring
     # them (they set each run's step count, hence its cosine schedule: fixing them makes a rerun repeat a run)
 
@@ -233,9 +235,12 @@ def _gains_dict(param, theta, pr) -> dict:
 
 
 def steps_for(budget, ratio, samples, val_samples, val_every, screen=0) -> int:
-    """Optimiser steps that fit the budget if no step is halved and no plant is promoted (sets the
-    cosine schedule's length). A step is one candidate's cost and one gradient."""
-    per_step = (ratio + 1) * samples + (val_samples + screen) / val_every
+    """The number of optimiser steps, which sets the cosine schedule's length: the steps that fit the
+    budget if a step cost one gradient and the validation (and screening) runs. This is the first
+    study's rule, kept so that its runs repeat step for step; since the tuner judges a candidate by
+    its cost first, an accepted step costs one gradient and one cost, and the budget stop
+    (``tuning.baselines.gradient``) may end a run a step or two early."""
+    per_step = ratio * samples + (val_samples + screen) / val_every
     return max(1, int((budget - samples - val_samples - screen - ratio * samples) // per_step))
 
 
@@ -243,7 +248,8 @@ def _settings(cfg: Config, ratio: float) -> Settings:
     return Settings(steps=steps_for(cfg.budget, ratio, cfg.samples, cfg.val_samples, cfg.val_every, cfg.screen),
                     samples=cfg.samples, val_samples=cfg.val_samples, lr=cfg.lr, val_every=cfg.val_every,
                     patience=10 ** 6, grad=cfg.grad, screen=cfg.screen, promote=cfg.promote,
-                    promote_max=cfg.promote_max)
+                    promote_max=cfg.promote_max, promote_above=cfg.promote_above,
+                    breached=cfg.breached)
 
 
 def first_reaching(history: list, target: float):
@@ -601,7 +607,10 @@ def claim_only(out: Path, cfg: Config = Config(), *, log=print, cache: Path | No
     train = problem(lc_naive, p, obj, cfg.samples, 0, cfg.grad)
     train.scale = dict(scale)
     theta0 = p.from_gains(lc_naive.case.gains, train.kb, train.e1_0)
-    timing = bl.grad_ratio(train, theta0)
+    fixed = {k: float(v) for k, v in (kv.split("=") for kv in cfg.ratios.split(",") if kv)}
+    timing = bl.grad_ratio(train, theta0)  # measured; the step count depends on it unless --ratios fixes it
+    if "spc" in fixed:
+        timing = {**timing, "measured_ratio": timing["ratio"], "ratio": fixed["spc"]}
     s = _settings(cfg, timing["ratio"])
     t0 = time.perf_counter()
     run_ = bl.gradient(lc_naive, p, obj, s, out / "runs" / "spc_naive", budget_sims=cfg.budget, scale=scale,

@@ -243,7 +243,14 @@ def _cmd_tune(args) -> int:
     write_text(out / "gains.toml", case_mod.gains_toml(loaded.controller, g1))
     write_json(out / "history.json", {"controller": loaded.controller, "best_step": res["best_step"],
                                        "best_val_cost": res["best_val"], "scale": res["scale"],
-                                       "history": res["history"]})
+                                       "stopped": res["stopped"], "history": res["history"]})
+    if res["stopped"] == "stuck":
+        print(f"stopped at step {res['last_step']}: every candidate step breached a training plant "
+              f"(or the screening safeguard ran out of halvings); the result is the best validated iterate, "
+              f"step {res['best_step']}")
+    elif res["stopped"] == "patience":
+        print(f"stopped early at step {res['last_step']}: no better validated iterate for "
+              f"{settings.patience} validations")
     rows = _before_after(loaded, val, res["theta0"], res["best_theta"])
     write_json(out / "before_after.json", rows)
     _tune_plots(loaded, res, g0, g1, out)

@@ -1,5 +1,6 @@
 """Tuning: parameterisation, objective, gradients against finite differences, the loop, resume, CLI."""
 
+import functools
 import json
 from pathlib import Path
 
@@ -44,6 +45,7 @@ def test_box_bounds_hold_for_any_theta():
         assert 1e3 <= k1 <= 1e7
 
 
+@functools.lru_cache(maxsize=None)  # compiled once per mode, shared by the gradient tests
 def _problem(grad):
     lc = parse({**SHORT, "controller": {"kind": "spc"}})
     pr = Problem(lc, Parameterisation("spc"), Objective(), 2, 0, grad)
@@ -119,6 +121,44 @@ def test_tuner_lowers_the_cost_and_never_accepts_a_breach(tmp_path):
     assert not bool(jnp.any(m.barrier_breached)) and not bool(jnp.any(m.violated))
 
 
+BREACHED_START = {"sim": {"T": 0.2, "window": [0.0, 0.2]}, "controller": {"kind": "spc", "rho": 0.01},
+                  "uncertainty": {"seed": 5, "m": {"dist": "uniform", "low": 6.4, "high": 9.6},
+                                  "initial.v": {"dist": "uniform", "low": 0.0, "high": 0.02}}}  # plants 1, 3: s(0) > rho
+
+
+@pytest.mark.parametrize("grad", ["fwd", "secant"])
+def test_the_gradient_skips_breached_plants(grad):
+    lc, p = parse(BREACHED_START), Parameterisation("spc")
+    pr = Problem(lc, p, Objective(), 4, 0, grad)
+    inside = Problem(lc, p, Objective(), 0, 0, grad, extra=((0, 0), (0, 2)))
+    th = p.from_gains(lc.case.gains, lc.case.kb, pr.e1_0)
+    pr.scale = inside.scale = pr.set_scale(th)
+    _, (_, m) = pr.cost(th)
+    b = np.asarray(m.barrier_breached)
+    assert b.tolist() == [False, True, False, True]
+    (v, _), g = pr.value_and_grad(th, ~b)
+    (v_all, _), g_all = pr.value_and_grad(th)
+    (_, _), g_in = inside.value_and_grad(th)
+    assert float(v) == float(v_all)  # the value still counts every plant
+    # mean over 4 plants, derivatives through plants 0 and 2 only: half the 2-plant mean's gradient
+    np.testing.assert_allclose(np.asarray(g), 0.5 * np.asarray(g_in), rtol=1e-10, atol=1e-300)
+    assert not np.allclose(np.asarray(g_all), np.asarray(g))
+
+
+def test_carry_from_a_breached_start_moves_and_never_adds_a_breaching_plant(tmp_path):
+    lc, p = parse(BREACHED_START), Parameterisation("spc")
+    s = Settings(steps=4, samples=4, val_samples=2, val_every=4, lr=0.1, breached="carry")
+    r = tune(lc, p, Objective(), s, tmp_path)
+    h = [e for e in r["history"] if "cost" in e]
+    assert sum(e["accepted"] for e in h) >= 3
+    pr = r["train"]
+    start = np.asarray(pr.cost(r["theta0"])[1][1].barrier_breached)
+    for th in [p.from_gains(lc.case.gains._replace(**e["gains"]), lc.case.kb, pr.e1_0) for e in h] + [r["theta"]]:
+        _, (_, m) = pr.cost(th)
+        now = np.asarray(m.barrier_breached | m.violated | ~m.finite)
+        assert not np.any(now & ~start)
+
+
 def test_a_step_whose_every_candidate_breaches_ends_the_run(tmp_path):
     lc = parse({**SHORT, "controller": {"kind": "spc"}})
     s = Settings(steps=5, samples=2, val_samples=2, val_every=5, lr=30.0, max_halvings=1)  # steps of e^30, e^15
@@ -162,6 +202,28 @@ def test_screening_promotes_risky_plants_and_resumes_the_same(tmp_path):
     assert [e.get("cost") for e in full["history"]] == [e.get("cost") for e in resumed["history"]]
 
 
+def test_the_screening_safeguard_reverts_an_iterate_that_breaches_more_screening_plants(tmp_path):
+    # one training plant, soft-oil screening plants and large steps: step 4 passes the training
+    # plant but breaches 6 of the 8 screening plants (found by a search over lr; deterministic)
+    lc = parse({"sim": {"T": 0.1, "window": [0.0, 0.1]}, "controller": {"kind": "spc"}, "initial": {"v": 0.003},
+                "uncertainty": {"seed": 5, "m": {"dist": "uniform", "low": 6.4, "high": 9.6},
+                                "beta_e": {"dist": "uniform", "low": 0.3e9, "high": 1.3e9}}})
+    s = Settings(steps=6, samples=1, val_samples=2, val_every=1, lr=1.0, screen=8, promote=1, promote_max=1)
+    r = tune(lc, Parameterisation("spc"), Objective(), s, tmp_path)
+    h = r["history"]
+    rev = [e for e in h if "reverted_to" in e]
+    assert rev, "the case no longer exercises the safeguard"
+    first = rev[0]
+    anchor = next(e for e in h if e["step"] == first["reverted_to"])
+    nxt = next(e for e in h if e["step"] == first["step"] + 1)
+    assert first["screen_breached"] > anchor["screen_breached"]
+    assert nxt["gains"] == next(e for e in h if e["step"] == anchor["step"] + 1)["gains"]  # back to the anchor's θ
+    assert [e["step_scale"] for e in rev] == [0.5 ** (k + 1) for k in range(len(rev))]
+    kept = [e["screen_breached"] for e in h if "screen_breached" in e and "reverted_to" not in e]
+    assert kept == sorted(kept, reverse=True)  # never more screening breaches than the last kept iterate
+    assert r["best_step"] not in {e["step"] for e in rev}
+
+
 def test_resume_after_a_kill_ends_in_the_same_gains(tmp_path, monkeypatch):
     lc = parse({**SHORT, "sim": {"T": 0.1, "window": [0.0, 0.1]}, "controller": {"kind": "spc"}})
     s = Settings(steps=3, samples=2, val_samples=2, val_every=1, lr=0.1)
@@ -187,6 +249,7 @@ def test_resume_after_a_kill_ends_in_the_same_gains(tmp_path, monkeypatch):
     ({"steps": 0}, "tuning.steps"),
     ({"screen": -1}, "tuning.screen"),
     ({"promote": 0}, "tuning.promote"),
+    ({"breached": "ignore"}, "tuning.breached"),
     ({"aggregate": "median"}, "tuning.aggregate"),
     ({"ise": 0.0, "smooth_max": 0.0}, "tuning"),
     ({"bounds": {"k9": [1, 2]}}, "tuning.bounds.k9"),

@@ -177,6 +177,9 @@ def _recorded(train: Problem, rec: Recorder, ratio: float, scale):
         if kind == "scale":
             rec.add(pr.n)
             return
+        if kind == "pg":  # per-plant gradients: as costly as one value-and-gradient
+            rec.add(ratio * pr.n)
+            return
         c, (_, m) = out[0] if kind == "vg" else out
         sims = (ratio if kind == "vg" else 1.0) * pr.n
         if pr.role == 0:

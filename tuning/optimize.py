@@ -11,20 +11,29 @@ One run:
 * every candidate step is checked on the training batch, by its cost alone (one simulation per
   plant; the gradient is computed only at the candidate that is accepted): if any plant leaves kb,
   breaches the barrier or goes non-finite, the step is halved (up to ``max_halvings`` times), so an
-  accepted iterate never breaches on the training batch (if the *start* breaches, a candidate is
-  accepted when it lowers the constraint term). A step whose every candidate is rejected ends the
-  run (``stopped = "stuck"``): θ and the optimiser state are unchanged, so the next step would
-  retry the identical update;
+  accepted iterate never breaches on the training batch. If the start breaches on some training
+  plants, ``breached = "constraint"`` (the default) accepts a candidate that lowers the mean
+  constraint term; ``"carry"`` accepts one that breaches only where the current iterate does (so
+  the breaching set never grows, and shrinks as plants recover), and leaves a breached plant
+  whose own gradient has exploded out of the direction (its derivatives through a breached run say
+  nothing about a finite step, and would set the direction alone). A step whose every
+  candidate is rejected ends the run (``stopped = "stuck"``): θ and the optimiser state are
+  unchanged, so the next step would retry the identical update;
 * validation every ``val_every`` steps; the result is the validated iterate with the fewest
   validation plants breaching, then the lowest validation cost; early stop after ``patience``
   validations without improvement;
 * optional **screening** (``screen`` > 0): at each validation, the iterate is also simulated on a
   larger screening batch (indices 0…screen−1 of seed + 2, cost only), and up to ``promote`` of its
   plants that come closest to kb or to the barrier without breaching (max(‖e1/kb‖_p, ‖s/ρ‖_p) ≥
-  margin) join the training batch for the rest of the run, at most ``promote_max`` in all. The
+  ``promote_above``, the objective's margin by default) join the training batch for the rest of
+  the run, at most ``promote_max`` in all. The
   training batch grows where the uncertainty's tail is, so that the acceptance rule guards it;
   the current iterate stays feasible on the grown batch. Screening breaches count with the
-  validation breaches when the result is picked;
+  validation breaches when the result is picked. And a **safeguard**: an iterate that breaches
+  more screening plants than the last validated one is reverted to that one (θ and the optimiser
+  state) and every later step is halved (``step_scale``); the run ends as stuck once the scale is
+  below what ``max_halvings`` halvings reach. So the screening breaches of the validated
+  iterates never increase, even across a cliff the few training plants do not see;
 * the whole state is checkpointed atomically after every step, so ``resume`` continues a killed
   run and ends with the same gains as an uninterrupted one.
 """
@@ -51,6 +60,7 @@ from .parameterisation import Parameterisation
 
 
 GRADS = ("fwd", "rev", "secant")
+BREACHED = ("constraint", "carry")
 
 
 @dataclass(frozen=True)
@@ -70,6 +80,11 @@ class Settings:
     screen: int = 0  # screening plants (seed + 2); 0: no screening
     promote: int = 2  # screening plants promoted into the training batch per validation, at most
     promote_max: int = 16  # promoted plants in all, at most
+    promote_above: float = -1.0  # the risk a plant must reach to be promoted; < 0: the objective's margin
+    # from an iterate that breaches on training plants: "constraint" accepts a candidate that lowers
+    # the mean constraint term; "carry" one that adds no breaching plant, with exploded gradients of
+    # breached plants left out of the direction
+    breached: str = "constraint"
 
     def __post_init__(self):
         for k in ("screen", "max_halvings"):
@@ -80,8 +95,12 @@ class Settings:
             v = getattr(self, k)
             if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
                 raise CaseError(f"tuning.{k} = {v!r}: must be a whole number > 0")
+        if isinstance(self.promote_above, bool) or not isinstance(self.promote_above, (int, float)):
+            raise CaseError(f"tuning.promote_above = {self.promote_above!r}: must be a number (a risk ratio, e.g. 0.8)")
         if not self.lr > 0:
             raise CaseError(f"tuning.lr = {self.lr!r}: must be > 0")
+        if self.breached not in BREACHED:
+            raise CaseError(f"tuning.breached = {self.breached!r}: must be one of {', '.join(repr(b) for b in BREACHED)}")
         if self.grad not in GRADS:
             raise CaseError(f"tuning.grad = {self.grad!r}: must be one of {', '.join(repr(g) for g in GRADS)}")
         if isinstance(self.secant_h, bool) or not isinstance(self.secant_h, (int, float)) or not 0 < self.secant_h <= 1:
@@ -155,27 +174,51 @@ class Problem:
             axes = self.axes.__class__(**{**self.axes.__dict__, "gains": jax.tree.map(lambda _: None, gains)})
             return jax.vmap(run, in_axes=(axes, 0))(case, self.keys)
 
-        def cost(theta, scale):
+        def per_plant(theta, scale):
             m = metrics(theta)
             t = terms(m, obj.margin)
-            return aggregate(per_plant_cost(t, obj, scale), obj), (t, m)
+            return per_plant_cost(t, obj, scale), (t, m)
+
+        def cost(theta, scale):
+            c, aux = per_plant(theta, scale)
+            return aggregate(c, obj), aux
+
+        def masked(c, mask):
+            # the value unchanged; derivatives only through the plants in mask (breached plants'
+            # derivatives explode and carry no information about a finite step, docs/tuning_study.md §4)
+            return jnp.where(mask, c, jax.lax.stop_gradient(c))
+
+        def masked_cost(theta, scale, mask):
+            c, aux = per_plant(theta, scale)
+            return aggregate(masked(c, mask), obj), aux
 
         self._metrics = jax.jit(metrics)
         self._cost = jax.jit(cost)
+
+        def plant_grads(theta, scale):  # (plants, parameters): each plant's own cost gradient
+            if grad == "secant":
+                steps = secant_h * jnp.eye(theta.size, dtype=theta.dtype)
+                c = jax.vmap(lambda th: per_plant(th, scale)[0])(jnp.concatenate([theta + steps, theta - steps]))
+                return ((c[: theta.size] - c[theta.size:]) / (2.0 * secant_h)).T
+            jac = jax.jacrev if grad == "rev" else jax.jacfwd
+            return jac(lambda th: per_plant(th, scale)[0])(theta)
+
+        self._plant_grads = jax.jit(plant_grads)
         if grad == "rev":
-            self._vg = jax.jit(jax.value_and_grad(cost, has_aux=True))
+            self._vg = jax.jit(jax.value_and_grad(masked_cost, has_aux=True))
         elif grad == "secant":
-            def vg(theta, scale):
-                val, aux = cost(theta, scale)
+            def vg(theta, scale, mask):
+                c0, aux = per_plant(theta, scale)
                 steps = secant_h * jnp.eye(theta.size, dtype=theta.dtype)
                 both = jnp.concatenate([theta + steps, theta - steps])
-                c = jax.vmap(lambda th: cost(th, scale)[0])(both)
-                return (val, aux), (c[: theta.size] - c[theta.size:]) / (2.0 * secant_h)
+                c = jax.vmap(lambda th: per_plant(th, scale)[0])(both)  # (2·p, plants)
+                c = jax.vmap(lambda row: aggregate(jnp.where(mask, row, c0), obj))(c)  # masked plants held
+                return (aggregate(c0, obj), aux), (c[: theta.size] - c[theta.size:]) / (2.0 * secant_h)
             self._vg = jax.jit(vg)
         else:
-            def vg(theta, scale):
+            def vg(theta, scale, mask):
                 val, aux = cost(theta, scale)
-                g = jax.jacfwd(lambda th: cost(th, scale)[0])(theta)
+                g = jax.jacfwd(lambda th: masked_cost(th, scale, mask)[0])(theta)
                 return (val, aux), g
             self._vg = jax.jit(vg)
 
@@ -195,11 +238,18 @@ class Problem:
         self.scale = {k: float(jnp.maximum(jnp.mean(t[k]), 1e-30)) for k in ("ise", "itae", "smooth_max", "effort")}
         return self.scale
 
-    def value_and_grad(self, theta):
-        return self._seen("vg", theta, self._vg(theta, self.scale))
+    def value_and_grad(self, theta, mask=None):
+        """The cost and its gradient; with ``mask`` (bool per plant), the gradient only through the
+        plants where it is True (the others' costs still count in the value)."""
+        mask = jnp.ones(self.n, bool) if mask is None else jnp.asarray(mask, bool)
+        return self._seen("vg", theta, self._vg(theta, self.scale, mask))
 
     def cost(self, theta):
         return self._seen("cost", theta, self._cost(theta, self.scale))
+
+    def plant_grads(self, theta):
+        """Every plant's own gradient, (plants, parameters) (as costly as one value_and_grad)."""
+        return self._seen("pg", theta, self._plant_grads(theta, self.scale))
 
 
 # callables f(problem, kind, theta, out), kind in ("cost", "vg", "scale"), told of every evaluation
@@ -250,6 +300,7 @@ def tune(loaded: LoadedCase, param: Parameterisation, obj: Objective, settings: 
     train = mk(settings.samples, 0)
     val = mk(settings.val_samples, 1)
     screen = mk(settings.screen, 2) if settings.screen and _uncertain(loaded) else None
+    level = obj.margin if settings.promote_above < 0 else settings.promote_above
     theta0 = param.from_gains(loaded.case.gains, train.kb, train.e1_0)
     scale = train.set_scale(theta0)
     val.scale = scale
@@ -275,6 +326,10 @@ def tune(loaded: LoadedCase, param: Parameterisation, obj: Objective, settings: 
         best = (float(z["best_val"]), jnp.asarray(z["best_theta"]), int(z["best_step"]))
         since_best = int(z["since_best"])
         stopped = str(z["stopped"]) or None
+        step_scale = float(z["step_scale"])
+        anchor = (jnp.asarray(z["anchor_theta"]),
+                  jax.tree.unflatten(structure, [jnp.asarray(z[f"anchor_opt_{i}"]) for i in range(int(z["n_opt"]))]),
+                  int(z["anchor_breached"]), int(z["anchor_step"]))
     else:
         with jax.numpy_dtype_promotion("standard"):
             opt_state = opt.init(theta0)
@@ -286,8 +341,11 @@ def tune(loaded: LoadedCase, param: Parameterisation, obj: Objective, settings: 
         if screen is not None:
             _, (_, sm0) = screen.cost(theta0)
             entry.update(screen_breached=int(jnp.sum(breached(sm0))),
-                         promoted=[[2, i] for i in _promote(sm0, obj.margin, set(), settings.promote)])
+                         promoted=[[2, i] for i in _promote(sm0, level, set(), settings.promote)])
         history.append(entry)
+        step_scale = 1.0
+        # the last validated iterate the safeguard may revert to: (θ, optimiser state, screening breaches, step)
+        anchor = (theta0, opt_state, entry.get("screen_breached", 0), 0)
     # the promoted plants so far, replayed from the history (so a resumed run rebuilds its batch)
     extra = [tuple(pi) for e in history for pi in e.get("promoted", [])]
     if extra:
@@ -298,7 +356,12 @@ def tune(loaded: LoadedCase, param: Parameterisation, obj: Objective, settings: 
         return e.get("val_breached", 0) + e.get("screen_breached", 0)
 
     best_breach = min([_breaches(e) for e in history if e.get("step") == best[2] and "val_breached" in e] or [0])
-    (cost, (t, m)), g = train.value_and_grad(theta)
+    carry = settings.breached == "carry"
+
+    def vg_at(pr, th, m=None):
+        return _value_and_grad(pr, th, m) if carry else pr.value_and_grad(th)
+
+    (cost, (t, m)), g = vg_at(train, theta)
     t_start = time.perf_counter()
     step = step0
     for step in range(step0 + 1, settings.steps + 1):
@@ -306,18 +369,18 @@ def tune(loaded: LoadedCase, param: Parameterisation, obj: Objective, settings: 
             break
         gmax = float(jnp.max(jnp.abs(g)))
         gnorm = gmax * float(jnp.linalg.norm(g / gmax)) if 0 < gmax < np.inf else gmax  # no overflow
-        cur_breach = bool(jnp.any(breached(m)))
+        cur_b = np.asarray(breached(m))
         cur_con = float(jnp.mean(t["constraint"]))
         with jax.numpy_dtype_promotion("standard"):  # optax mixes its int32 step count with floats
             updates, new_opt = opt.update(g, opt_state, theta)
         accepted, rejected_candidates = False, 0
         for h in range(settings.max_halvings + 1):
-            cand = theta + (0.5 ** h) * updates
+            cand = theta + (step_scale * 0.5 ** h) * updates
             # the cost first (one simulation per plant); the gradient only for a candidate that passes
             c_cost, (c_t, c_m) = train.cost(cand)
-            if _acceptable(c_cost, c_t, c_m, cur_breach, cur_con):
-                (c_cost, (c_t, c_m)), c_g = train.value_and_grad(cand)
-                if _acceptable(c_cost, c_t, c_m, cur_breach, cur_con) and bool(jnp.all(jnp.isfinite(c_g))):
+            if _acceptable(c_cost, c_t, c_m, cur_b, cur_con, carry):
+                (c_cost, (c_t, c_m)), c_g = vg_at(train, cand, c_m)
+                if _acceptable(c_cost, c_t, c_m, cur_b, cur_con, carry) and bool(jnp.all(jnp.isfinite(c_g))):
                     accepted = True
                     break
             rejected_candidates += 1
@@ -336,29 +399,41 @@ def tune(loaded: LoadedCase, param: Parameterisation, obj: Objective, settings: 
         if step % settings.val_every == 0 or step == settings.steps or stopped:
             vc, (vt, vm) = val.cost(theta)
             entry.update({"val_cost": float(vc), "val_terms": _summary(vt), "val_breached": int(jnp.sum(breached(vm)))})
+            revert = False
             if screen is not None:
                 _, (_, sm) = screen.cost(theta)
                 entry["screen_breached"] = int(jnp.sum(breached(sm)))
+                revert = entry["screen_breached"] > anchor[2]
             n_breach = _breaches(entry)
             # best: fewest validation (and screening) plants breaching, then the lowest validation cost
-            if (n_breach, float(vc)) < (best_breach, best[0]):
+            if not revert and (n_breach, float(vc)) < (best_breach, best[0]):
                 best, since_best, best_breach = (float(vc), theta, step), 0, n_breach
             else:
                 since_best += 1
-            if screen is not None and not stopped and len(extra) < settings.promote_max:
+            if revert:
+                # the safeguard: back to the last validated iterate, with every later step halved
+                theta, opt_state = anchor[0], anchor[1]
+                step_scale *= 0.5
+                entry.update(reverted_to=anchor[3], step_scale=step_scale)
+                (cost, (t, m)), g = vg_at(train, theta)
+                if step_scale < 0.5 ** settings.max_halvings and not stopped:
+                    stopped = entry["stopped"] = "stuck"
+            elif screen is not None:
+                anchor = (theta, opt_state, entry["screen_breached"], step)
+            if screen is not None and not stopped and not revert and len(extra) < settings.promote_max:
                 taken = {i for o, i in extra if o == 2}
                 k = min(settings.promote, settings.promote_max - len(extra))
-                new = [(2, i) for i in _promote(sm, obj.margin, taken, k)]
+                new = [(2, i) for i in _promote(sm, level, taken, k)]
                 if new:
                     entry["promoted"] = [list(pi) for pi in new]
                     extra = extra + new
                     train = mk(settings.samples, 0, extra)
                     train.scale = scale
-                    (cost, (t, m)), g = train.value_and_grad(theta)
+                    (cost, (t, m)), g = vg_at(train, theta)
         if since_best >= settings.patience and not stopped:
             stopped = entry["stopped"] = "patience"
         history.append(entry)
-        _save(ckpt, theta, opt_state, step, history, best, since_best, meta, stopped)
+        _save(ckpt, theta, opt_state, step, history, best, since_best, meta, stopped, step_scale, anchor)
         if progress is not None:
             progress(step, float(cost), float(jnp.mean(t["constraint"])), gnorm)
     return {"history": history, "best_theta": best[1], "best_val": best[0], "best_step": best[2],
@@ -366,19 +441,60 @@ def tune(loaded: LoadedCase, param: Parameterisation, obj: Objective, settings: 
             "stopped": stopped, "train": train, "val": val, "screen": screen}
 
 
-def _acceptable(c_cost, c_t, c_m, cur_breach: bool, cur_con: float) -> bool:
-    """A candidate is finite and breaches no training plant (or, from a breached start, lowers the constraint)."""
+def _acceptable(c_cost, c_t, c_m, cur_b, cur_con: float, carry: bool) -> bool:
+    """A candidate is finite and breaches no training plant. From an iterate that breaches some:
+    with ``carry``, it breaches none that the iterate keeps inside; otherwise it lowers the mean
+    constraint term."""
     if not bool(jnp.isfinite(c_cost)):
         return False
-    if not bool(jnp.any(breached(c_m))):
+    c_b = np.asarray(breached(c_m))
+    if not c_b.any():
         return True
-    return cur_breach and float(jnp.mean(c_t["constraint"])) < cur_con
+    if carry:
+        return not bool(np.any(c_b & ~cur_b))
+    return bool(cur_b.any()) and float(jnp.mean(c_t["constraint"])) < cur_con
 
 
-def _save(path, theta, opt_state, step, history, best, since_best, meta, stopped=None):
+EXPLODED = 100.0  # a breached plant's gradient norm beyond this many times the median inside plant's
+
+
+def _value_and_grad(train: Problem, theta, m=None):
+    """The cost at θ and its gradient. On a feasible iterate, the plain gradient. Where some
+    training plants breach, a breached plant whose own gradient has exploded (non-finite, or more
+    than EXPLODED times the median norm of the plants inside) is left out of the gradient (not of
+    the value): through a breached, oscillating 20 s run such a derivative says nothing about a
+    finite step (docs/tuning_study.md §4), and it would set the direction alone. ``m``: θ's
+    metrics if known; else they come from a first pass."""
+    out = None
+    if m is None:
+        out = train.value_and_grad(theta)
+        m = out[0][1][1]
+    b = np.asarray(breached(m))
+    if b.any():
+        norms = _row_norms(np.asarray(train.plant_grads(theta), dtype=float))
+        ref = np.median(norms[~b]) if (~b).any() else np.inf
+        drop = b & ~(norms <= EXPLODED * ref)  # non-finite norms compare False: dropped
+        if drop.any() and not drop.all():
+            return train.value_and_grad(theta, ~drop)
+    return out if out is not None else train.value_and_grad(theta)
+
+
+def _row_norms(g):
+    """Euclidean norm of each row, without overflow (non-finite rows give inf)."""
+    with np.errstate(all="ignore"):
+        top = np.max(np.abs(g), axis=1)
+        ok = np.isfinite(top) & (top > 0)
+        out = np.where(ok, top * np.sqrt(np.sum((g / np.where(ok, top, 1.0)[:, None]) ** 2, axis=1)), top)
+    return np.where(np.all(np.isfinite(g), axis=1), out, np.inf)
+
+
+def _save(path, theta, opt_state, step, history, best, since_best, meta, stopped, step_scale, anchor):
     leaves = jax.tree.leaves(opt_state)
     arrays = {"theta": np.asarray(theta), "step": np.asarray(step), "history": np.asarray(json.dumps(history)),
-              "stopped": np.asarray(stopped or ""),
+              "stopped": np.asarray(stopped or ""), "step_scale": np.asarray(step_scale),
+              "anchor_theta": np.asarray(anchor[0]), "anchor_breached": np.asarray(anchor[2]),
+              "anchor_step": np.asarray(anchor[3]),
+              **{f"anchor_opt_{i}": np.asarray(leaf) for i, leaf in enumerate(jax.tree.leaves(anchor[1]))},
               "best_val": np.asarray(best[0]), "best_theta": np.asarray(best[1]), "best_step": np.asarray(best[2]),
               "since_best": np.asarray(since_best), "meta": np.asarray(meta), "n_opt": np.asarray(len(leaves))}
     arrays.update({f"opt_{i}": np.asarray(leaf) for i, leaf in enumerate(leaves)})
