@@ -175,11 +175,12 @@ def test_screening_promotes_risky_plants_and_resumes_the_same(tmp_path):
     base = {**SHORT, "sim": {"T": 0.1, "window": [0.0, 0.1]}, "controller": {"kind": "spc"}}
     lc = parse(base)
     obj = Objective(margin=0.02)  # so that every screening plant counts as near the bounds
-    s = Settings(steps=3, samples=2, val_samples=2, val_every=1, lr=0.1, screen=6, promote=2, promote_max=3)
+    s = Settings(steps=3, samples=2, val_samples=2, val_every=1, lr=0.1, screen=6, promote=1, promote_max=2)
     p = Parameterisation("spc")
     full = tune(lc, p, obj, s, tmp_path / "a")
     promoted = [tuple(pi) for e in full["history"] for pi in e.get("promoted", [])]
-    assert len(promoted) == 3 and all(o == 2 for o, _ in promoted) and len(set(promoted)) == 3
+    assert len(promoted) == 2 and all(o == 2 for o, _ in promoted) and len(set(promoted)) == 2
+    assert [e["step"] for e in full["history"] if "promoted" in e] == [0, 1]  # one per validation
     assert full["train"].members == ((0, 0), (0, 1), *promoted)
     # a promoted plant is the screening batch's own plant (same seed + 2, same index)
     scr = full["screen"]

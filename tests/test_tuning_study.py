@@ -107,6 +107,7 @@ def test_fd_check_agrees_on_a_short_horizon(tiny):
     assert float(np.linalg.norm(h["grad"])) <= float(np.mean(h["per_plant_grad_norm"])) + 1e-12
 
 
+@pytest.mark.slow  # 80 s on 2 cores: the whole study script at a tiny setting (its parts are tested above)
 def test_tuning_study_smoke(tmp_path):
     from experiments import tuning_study
 
