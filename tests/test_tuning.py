@@ -162,12 +162,16 @@ def test_carry_from_a_breached_start_moves_and_never_adds_a_breaching_plant(tmp_
 def test_a_step_whose_every_candidate_breaches_ends_the_run(tmp_path):
     lc = parse({**SHORT, "controller": {"kind": "spc"}})
     s = Settings(steps=5, samples=2, val_samples=2, val_every=5, lr=30.0, max_halvings=1)  # steps of e^30, e^15
+    fixed = {"ise": 2.0, "itae": 1.0, "smooth_max": 0.5, "effort": 3.0}  # a normalisation given, not measured
     with _Count() as count:
-        r = tune(lc, Parameterisation("spc"), Objective(), s, tmp_path)
+        r = tune(lc, Parameterisation("spc"), Objective(), s, tmp_path, scale=fixed)
+    assert r["scale"] == fixed == r["train"].scale == r["val"].scale
+    assert r["history"][0]["val_cost"] == float(r["val"].cost(r["theta0"])[0])
     last = r["history"][-1]
     assert r["stopped"] == last["stopped"] == "stuck" and last["step"] == 1
     assert last["breached_candidates"] == 2 and not last["accepted"]
     assert count.n[(0, "vg")] == 1 and count.n[(0, "cost")] == 2  # the rejected candidates cost no gradient
+    assert (0, "scale") not in count.n
     assert "val_cost" in last and r["best_step"] == 0  # the last iterate (the start) is validated
 
 

@@ -167,10 +167,9 @@ class _Stop(Exception):
 
 
 @contextmanager
-def _recorded(train: Problem, rec: Recorder, ratio: float, scale):
+def _recorded(rec: Recorder, ratio: float):
     """Count every Problem's evaluations in ``rec`` (through ``optimize.OBSERVERS``); training
-    evaluations also enter the best-so-far. With ``scale``, ``train``'s normalisation is fixed to it
-    instead of the start's."""
+    evaluations also enter the best-so-far."""
 
     def seen(pr, kind, theta, out):
         _block(out)
@@ -187,18 +186,11 @@ def _recorded(train: Problem, rec: Recorder, ratio: float, scale):
         else:
             rec.add(sims)
 
-    if scale is not None:
-        def fixed(theta):
-            train.scale = dict(scale)
-            return train.scale
-
-        train.set_scale = fixed
     optimize.OBSERVERS.append(seen)
     try:
         yield
     finally:
         optimize.OBSERVERS.remove(seen)
-        train.__dict__.pop("set_scale", None)
 
 
 def gradient(loaded, param, obj, settings: Settings, out: Path, *, budget_sims: float | None = None,
@@ -233,10 +225,10 @@ def gradient(loaded, param, obj, settings: Settings, out: Path, *, budget_sims: 
             stopped = "budget"
             raise _Stop
 
-    with _recorded(train, rec, timing["ratio"], scale):
+    with _recorded(rec, timing["ratio"]):
         rec.start()
         try:
-            res = tune(loaded, param, obj, settings, out, progress=stop)
+            res = tune(loaded, param, obj, settings, out, progress=stop, scale=scale)
             stopped = res["stopped"]
         except _Stop:
             res = _from_checkpoint(out / "checkpoint.npz")

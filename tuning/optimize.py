@@ -294,15 +294,22 @@ def _promote(screen_m, margin: float, taken: set, k: int) -> list:
 
 
 def tune(loaded: LoadedCase, param: Parameterisation, obj: Objective, settings: Settings, out: Path,
-         *, resume: bool = False, progress=None) -> dict:
-    """Run (or resume) the tuner; writes out/checkpoint.npz and returns the history and best θ."""
+         *, resume: bool = False, progress=None, scale: dict | None = None) -> dict:
+    """Run (or resume) the tuner; writes out/checkpoint.npz and returns the history and best θ.
+
+    ``scale`` fixes the objective's normalisation (a term's divisor, by name); by default each
+    term is divided by its mean at the starting gains on the training batch. Runs from different
+    starts minimise the same function only with the same ``scale``."""
     mk = lambda n, off, extra=(): problem(loaded, param, obj, n, off, settings.grad, settings.secant_h, extra)
     train = mk(settings.samples, 0)
     val = mk(settings.val_samples, 1)
     screen = mk(settings.screen, 2) if settings.screen and _uncertain(loaded) else None
     level = obj.margin if settings.promote_above < 0 else settings.promote_above
     theta0 = param.from_gains(loaded.case.gains, train.kb, train.e1_0)
-    scale = train.set_scale(theta0)
+    if scale is None:
+        scale = train.set_scale(theta0)
+    else:
+        scale = train.scale = {k: float(scale[k]) for k in ("ise", "itae", "smooth_max", "effort")}
     val.scale = scale
     if screen is not None:
         screen.scale = scale
