@@ -1,6 +1,6 @@
 """Two probes of the tuned SPC gains' held-out failures (docs/tuning_study.md, section 1).
 
-    python -m experiments.tuning_tail_probes --study out/tuning_study_v4 \
+    python -m experiments.tuning_tail_probes --study out/tuning_study_v5 \
         --claim out/tuning_claim_guard1000_fixed --cache out/tuning_study_v3/heldout_cache \
         --out out/tuning_tail_probes
 
@@ -39,14 +39,35 @@ from tuning.parameterisation import Parameterisation
 PICK = "SPC tuned from naive (gradient)"
 
 
-def _metrics(gains: dict, values: dict, dt: float):
-    lc = parse({"controller": {"kind": "spc", **gains}, "sim": {"T": 20.0, "window": [16.0, 20.0], "dt": dt}})
+def _metrics(gains: dict, values: dict, dt: float, T: float):
+    lc = parse({"controller": {"kind": "spc", **gains}, "sim": {"T": T, "window": [0.8 * T, T], "dt": dt}})
     b = unc.apply(lc.case, values)
     run = jax.jit(jax.vmap(lambda c: simulate(c, lc.config, save=False).metrics, in_axes=(b.in_axes,)))
     return run(b.case)
 
 
+def breach_runs(gains: dict, values: dict, settings=((2.5e-4, None), (1.25e-4, None), (6.25e-5, None), (2.5e-4, 1e-6)),
+                T: float = 20.0) -> list:
+    """The plants ``values`` (uncertainty key -> array) under SPC ``gains``, once per (dt, barrier
+    clip) in ``settings`` (clip None: phajax's BARRIER_CLIP)."""
+    rows = []
+    clip0 = spc.BARRIER_CLIP
+    try:
+        for dt, clip in settings:
+            spc.BARRIER_CLIP = clip0 if clip is None else clip
+            mm = _metrics(gains, values, dt, T)
+            rows.append({"dt": dt, "barrier_clip": spc.BARRIER_CLIP,
+                         "breached": int(np.sum(np.asarray(mm.barrier_breached))),
+                         "left_kb": int(np.sum(np.asarray(mm.violated))),
+                         "first_breach_s": np.asarray(mm.first_breach_s).round(4).tolist(),
+                         "peak_mm_max": float(np.max(np.asarray(mm.peak_abs_e1))) * 1e3})
+    finally:
+        spc.BARRIER_CLIP = clip0
+    return rows
+
+
 def breach_probe(study: Path, cache: Path | None = None) -> dict:
+    """:func:`breach_runs` on the held-out plants where the study's tuned-from-naive pick fails."""
     cfg = ts.Config()
     gains = json.loads((study / "study.json").read_text())["heldout"][PICK]["gains"]
     held = ts.HeldOut(cfg, cache=cache or study / "heldout_cache")
@@ -54,20 +75,7 @@ def breach_probe(study: Path, cache: Path | None = None) -> dict:
     m = held.metrics("spc", lc.case.gains.__class__(**{k: jnp.asarray(v) for k, v in gains.items()}))
     bad = np.where(m["violated"] | m["barrier_breached"] | ~m["finite"])[0]
     values = {k: v[bad] for k, v in held.values.items()}
-    rows = []
-    clip0 = spc.BARRIER_CLIP
-    try:
-        for dt, clip in ((2.5e-4, clip0), (1.25e-4, clip0), (6.25e-5, clip0), (2.5e-4, 1e-6)):
-            spc.BARRIER_CLIP = clip
-            mm = _metrics(gains, values, dt)
-            rows.append({"dt": dt, "barrier_clip": clip,
-                         "breached": int(np.sum(np.asarray(mm.barrier_breached))),
-                         "left_kb": int(np.sum(np.asarray(mm.violated))),
-                         "first_breach_s": np.asarray(mm.first_breach_s).round(4).tolist(),
-                         "peak_mm_max": float(np.max(np.asarray(mm.peak_abs_e1))) * 1e3})
-    finally:
-        spc.BARRIER_CLIP = clip0
-    return {"gains": gains, "plants": bad.tolist(), "runs": rows}
+    return {"gains": gains, "plants": bad.tolist(), "runs": breach_runs(gains, values)}
 
 
 def tail_step(claim: Path, steps: int = 10, lr: float = 0.03) -> dict:
@@ -128,7 +136,7 @@ def tail_step(claim: Path, steps: int = 10, lr: float = 0.03) -> dict:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--study", type=Path, default=Path("out/tuning_study_v4"))
+    ap.add_argument("--study", type=Path, default=Path("out/tuning_study_v5"))
     ap.add_argument("--claim", type=Path, default=Path("out/tuning_claim_guard1000_fixed"))
     ap.add_argument("--cache", type=Path, default=None, help="held-out cache (default STUDY/heldout_cache)")
     ap.add_argument("--out", type=Path, default=Path("out/tuning_tail_probes"))
