@@ -471,11 +471,9 @@ def _value_and_grad(train: Problem, theta, m=None):
     than EXPLODED times the median norm of the plants inside) is left out of the gradient (not of
     the value): through a breached, oscillating 20 s run such a derivative says nothing about a
     finite step (docs/tuning_study.md §4), and it would set the direction alone. ``m``: θ's
-    metrics if known; else they come from a first pass."""
-    out = None
+    metrics if known; else they come from a cost evaluation (one simulation per plant)."""
     if m is None:
-        out = train.value_and_grad(theta)
-        m = out[0][1][1]
+        m = train.cost(theta)[1][1]
     b = np.asarray(breached(m))
     if b.any():
         norms = _row_norms(np.asarray(train.plant_grads(theta), dtype=float))
@@ -483,7 +481,7 @@ def _value_and_grad(train: Problem, theta, m=None):
         drop = b & ~(norms <= EXPLODED * ref)  # non-finite norms compare False: dropped
         if drop.any() and not drop.all():
             return train.value_and_grad(theta, ~drop)
-    return out if out is not None else train.value_and_grad(theta)
+    return train.value_and_grad(theta)
 
 
 def _row_norms(g):
