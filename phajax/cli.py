@@ -486,9 +486,10 @@ def _print_heldout(res, s, loaded, say=print):
     from tuning.scenario import HELDOUT_OFFSET
 
     for chk in res.step_checks:
-        say(f"step check (dt = {chk['dt']:g} s against {chk['dt_fine']:g} s, {chk['n']} plants): largest change "
-              f"{chk['worst']:.2%} of a reported metric, {'passed' if chk['passed'] else 'failed'} "
-              f"(limit {s.dt_tol:.0%})")
+        k = max(chk["rel_change"], key=lambda m: chk["rel_change"][m] / chk["allowed"][m])
+        say(f"step check (dt = {chk['dt']:g} s against {chk['dt_fine']:g} s, {chk['n']} plants): {k} moved "
+              f"{chk['rel_change'][k]:.2%}, {'passed' if chk['passed'] else 'failed'} (limit {s.dt_tol:.0%} or the "
+              f"chaos floor, the change from a 1e-9 nudge of each plant's mass: {chk['chaos_floor'][k]:.2%})")
     chk = res.step_checks[-1]
     if res.eval_dt != loaded.config.dt:
         where = "where they have converged" if chk["passed"] else "the finest step checked, and they have NOT converged there"

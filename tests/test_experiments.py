@@ -149,6 +149,22 @@ def test_scenario_heldout_short_compares_the_paper_and_a_gains_file_at_two_steps
     assert json.loads((tmp_path / "h.json").read_text()) == json.loads(json.dumps(out))
 
 
+def test_step_chaos_short_a_short_run_is_not_chaotic_and_converges_in_the_step(tmp_path):
+    """The short run is the control: on 0.2 s, no chaos has developed, so the nudge moves ISE by about
+    ε and the step by RK4's error. (On 20 s the same script measures the chaos of docs/scenario_tuning.md.)"""
+    from experiments import step_chaos
+
+    gains = tmp_path / "g.toml"
+    gains.write_text('[controller]\nkind = "spc"\nk1 = 1e5\nk2 = 5e-10\nh1 = 5e5\nh2 = 1e6\nrho = 0.06\nr = 50.0\n')
+    out = step_chaos.main([str(gains), "--n", "4", "--T", "0.2", "--halvings", "2", "--pool", "8",
+                           "--out", str(tmp_path / "c.json")])
+    assert [r["dt"] for r in out["refine"]] == [2.5e-4, 1.25e-4, 6.25e-5]
+    assert out["refine"][0]["max_rel_vs_finest"] < 1e-3
+    for row in out["nudge"]:
+        assert row["max_rel"] < 1e3 * row["eps"] + 1e-12, row  # linear response, no amplification
+    assert json.loads((tmp_path / "c.json").read_text()) == json.loads(json.dumps(out))
+
+
 def test_rig_grad_cost_short_times_both_gradients_and_they_agree(tmp_path):
     from experiments import rig_grad_cost
 

@@ -178,12 +178,24 @@ def test_step_check_passes_at_the_paper_gains_on_a_short_run(setup):
     lc, spec, ev, theta0, plants = setup
     chk = sc.step_check(lc.case, PARAM, CFG, sc.Settings(), theta0, plants)
     assert chk["passed"] and chk["worst"] < 1e-2 and chk["dt_fine"] == CFG.dt / 4
+    # a 0.2 s run is not chaotic: the 1e-9 nudge moves the metrics by about 1e-9, so the floor cannot
+    # hide a step error there, and the limit is dt_tol itself
+    assert max(chk["chaos_floor"].values()) < 1e-6, chk["chaos_floor"]
+    assert all(v == sc.Settings().dt_tol for v in chk["allowed"].values())
+
+
+def test_the_step_check_fails_where_the_step_moves_a_metric_beyond_the_floor(setup):
+    lc, spec, ev, theta0, plants = setup
+    tight = sc.Settings(dt_tol=1e-12)  # far below RK4's error at 0.25 ms against 62.5 µs, far above the floor
+    chk = sc.step_check(lc.case, PARAM, CFG, tight, theta0, plants)
+    assert not chk["passed"] and chk["worst_over_allowed"] > 1.0
 
 
 @pytest.mark.parametrize("kw, key", [
     ({"margin": 1.0}, "tuning.margin"), ({"margin": -0.1}, "tuning.margin"), ({"measure": "median"}, "tuning.measure"),
     ({"constraint": "hard"}, "tuning.constraint"), ({"samples": 0}, "tuning.samples"), ({"pool": 0}, "tuning.pool"),
     ({"stiffness": 3.0}, "tuning.stiffness"), ({"alpha": float("nan")}, "tuning.alpha"), ({"rounds": 1.5}, "tuning.rounds"),
+    ({"popsize": 0}, "tuning.popsize"), ({"sigma": 0.0}, "tuning.sigma"), ({"generations": -1}, "tuning.generations"),
 ])
 def test_a_bad_setting_is_refused_naming_the_key(kw, key):
     with pytest.raises(CaseError, match=key.replace(".", r"\.")):

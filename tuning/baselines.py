@@ -1,6 +1,6 @@
 """Derivative-free baselines for the tuner, and one accounting of cost for all three methods.
 
-CMA-ES (the ``cma`` package, in the ``bench`` extra) and random search minimise exactly the
+CMA-ES (the ``cma`` package, a runtime dependency: the scenario tuner's phase I uses it too) and random search minimise exactly the
 gradient tuner's function: the same θ (:mod:`tuning.parameterisation`), the same objective and the
 same fixed training batch (:meth:`tuning.optimize.Problem.cost`). :func:`gradient` runs the
 gradient tuner itself (:func:`tuning.optimize.tune`, unchanged) and records what it evaluates.

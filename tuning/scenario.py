@@ -8,7 +8,7 @@ The problem, as a user states it::
                  h_λ,i = log(|λ|max,i · dt / κ)          ≤ 0        (stiffness: the run's RK4 step stays
                                                                      inside its stability region)
                  h_u,i = log(max|u|_i / u_max)           ≤ 0        (effort: the drive's range, 10 V)
-                 run i finite                                      (else h = 1, infeasible)
+                 run i finite                                      (else h = NONFINITE_H, infeasible)
 
 θ are the unconstrained gains of :class:`tuning.parameterisation.Parameterisation`, so (38) holds by
 construction. The peaks are the simulator's p-norm smooth maxima (``constraint = "soft"``, p = 16,
@@ -27,9 +27,10 @@ The loop, a few named functions on one typed :class:`State`:
 
 * :func:`restore_finite` — a non-finite plant gives a flat constraint; back θ off toward the last
   iterate where all of S runs finite.
-* :func:`phase1` — when θ breaches on S: minimise Σ max(h + slack, 0)² by L-BFGS-B in the trust box
-  (an elastic, smooth phase I; SLSQP's own phase I stalled on incompatible linearisations).
-* :func:`phase2` — SLSQP on F with every h ≤ 0 and their Jacobians, in the trust box.
+* :func:`phase1` — when θ breaches on S: minimise Σ max(h + slack, 0)² by CMA-ES in the run's box,
+  one vmapped call per generation (derivative-free: the breached side is the cliff, where tangents
+  carry no direction; SLSQP's own phase I stalled on incompatible linearisations).
+* :func:`phase2` — SLSQP on F with every h ≤ 0 and their Jacobians, in the trust box around it.
 * :func:`cut` — the result on a large pool (cost only, vmapped chunks); the most violating pool
   plants join S (cutting planes); stop when none violates.
 * :func:`step_check` — the result at a quarter of the step; :func:`heldout` — an independent sample.
@@ -69,6 +70,7 @@ NONFINITE_H = 10.0  # a non-finite run's constraint value: flat, and worse than 
 # 10 ≈ 2e4×; breached runs measured up to ~5), so no solver prefers a diverged run to a breached one
 NONFINITE_LOGISE = 20.0  # a non-finite run's log(ISE in mm²·s)
 LSE_BETA = 20.0  # sharpness of the smooth maximum over eigenvalue magnitudes (in log space)
+CHAOS_EPS = 1e-9  # the step check's invisible plant change (relative, on the mass)
 SET_OFFSET, POOL_OFFSET, HELDOUT_OFFSET = 0, 1, 100  # seed offsets of the plant samples (independent)
 
 
@@ -108,6 +110,10 @@ class Settings:
     box: float = math.log(1000.0)  # half-width in θ (log gain) around the start, for the whole run
     step_box: float = math.log(10.0)  # trust region: half-width in θ around each round's start
     slack: float = 0.02  # phase I drives every h below −slack
+    popsize: int = 16  # phase I: CMA-ES population (one vmapped call of popsize × |S| runs per generation)
+    sigma: float = 1.0  # phase I: CMA-ES initial step in θ at most (log gain; 1.0 ≈ a factor e) ...
+    sigma_min: float = 0.05  # ... and at least (σ0 = the start's largest h, clipped to these)
+    generations: int = 40  # phase I: at most this many CMA-ES generations per round
     ftol: float = 1e-4
     chunk: int = 250  # plants per vmapped call on the pool and held-out sets
     dt_tol: float = 0.01  # the quarter-step check: largest allowed relative change of a reported metric
@@ -125,11 +131,11 @@ class Settings:
         _finite("alpha", self.alpha, 0.0, 1.0, low_open=True, high_open=True)
         _finite("stiffness", self.stiffness, 0.0, RK4_REAL_BOUND)
         _finite("u_max", self.u_max, 0.0)
-        for k in ("box", "step_box", "dt_tol"):
+        for k in ("box", "step_box", "dt_tol", "sigma", "sigma_min"):
             _finite(k, getattr(self, k), 0.0, low_open=True)
         _finite("slack", self.slack, 0.0, 1.0)
         _finite("ftol", self.ftol, 0.0, low_open=True)
-        for k in ("samples", "pool", "rounds", "maxiter", "chunk"):
+        for k in ("samples", "pool", "rounds", "maxiter", "chunk", "popsize", "generations"):
             _positive_int(k, getattr(self, k))
         for k in ("heldout", "add", "check_plants", "refine", "ascent", "ascent_steps"):
             _positive_int(k, getattr(self, k), 0)
@@ -237,8 +243,11 @@ class Evaluator:
     def _fn(self, kind, in_axes):
         key = (kind, jax.tree.structure(in_axes), tuple(jax.tree.leaves(in_axes)))
         if key not in self._fns:
-            f = (lambda th, c: self._one(th, c)[1]) if kind == "val" else jax.jacfwd(self._one, has_aux=True)
-            self._fns[key] = jax.jit(jax.vmap(f, in_axes=(None, in_axes)))
+            f = (lambda th, c: self._one(th, c)[1]) if kind != "jac" else jax.jacfwd(self._one, has_aux=True)
+            f = jax.vmap(f, in_axes=(None, in_axes))
+            if kind == "many":  # a population of θ on the same plants: one call of P·n runs
+                f = jax.vmap(f, in_axes=(0, None))
+            self._fns[key] = jax.jit(f)
         return self._fns[key]
 
     def _batch(self, values: dict):
@@ -253,6 +262,13 @@ class Evaluator:
         c, ax = self._batch(vals)
         out = self._fn("val", ax)(jnp.asarray(theta), c)
         return {k: np.asarray(v)[:n] for k, v in out.items()}
+
+    def values_many(self, thetas, values: dict) -> dict:
+        """Cost-only values of P gain vectors (P, d) on the same plants, in one vmapped call: (P, n, …)."""
+        vals, n = self._padded(values)
+        c, ax = self._batch(vals)
+        out = self._fn("many", ax)(jnp.asarray(thetas, dtype=float), c)
+        return {k: np.asarray(v)[:, :n] for k, v in out.items()}
 
     def jacobian(self, theta, values: dict):
         vals, n = self._padded(values)
@@ -420,6 +436,28 @@ class SetProblem:
     def hmax(self, th) -> float:
         return float(self.h(th).max())
 
+    def best_feasible(self):
+        """The evaluated θ with every h ≤ 0 and the lowest F (None if none): a solver that ends on an
+        infeasible iterate has often passed feasible, better points on the way."""
+        best, fb = None, math.inf
+        for k, v in list(self._v.items()) + [(k, vj[0]) for k, vj in self._j.items()]:
+            if float(np.max(v["h"])) <= 0:
+                f = measure_value(v["logise"][: self.n_obj], self.s)
+                if f < fb:
+                    best, fb = np.frombuffer(k, dtype=float).copy(), f
+        return best
+
+    def many(self, thetas):
+        """(V, F) of a population (P, d) on S in one vmapped call: V = :func:`violation` of each member's
+        constraints, F its measure."""
+        thetas = np.asarray(thetas, dtype=float)
+        v = self.ev.values_many(thetas, self.plants)
+        self.count.value_plants += self.n * len(thetas)
+        self.count.value_calls += 1
+        viol = violation(v["h"].reshape(len(thetas), -1), self.s.slack)
+        f = np.array([measure_value(row[: self.n_obj], self.s) for row in v["logise"]])
+        return viol, f, v["h"].reshape(len(thetas), -1).max(axis=1)
+
 
 def restore_finite(prob: SetProblem, theta, anchors: list, log: list, halvings: int = 6) -> np.ndarray:
     """θ, or if a plant of S runs non-finite there (a flat constraint nothing can act on), the point
@@ -441,67 +479,90 @@ def restore_finite(prob: SetProblem, theta, anchors: list, log: list, halvings: 
     return theta
 
 
-def phase1(prob: SetProblem, theta, lo, hi, settings: Settings, log: list) -> np.ndarray:
-    """Restore feasibility: minimise P(θ) = Σ max(h + slack, 0)² (smooth, elastic) in the box.
+def violation(h, slack: float) -> np.ndarray:
+    """Phase I's measure of infeasibility: Σ max(h + slack, 0)² over the last axis (0: feasible with slack)."""
+    r = np.maximum(np.asarray(h) + slack, 0.0)
+    return np.sum(r * r, axis=-1)
 
-    The breached side of the constraints is the cliff: a plant past its barrier chatters on the
-    clipped barrier term and its tangents describe that chatter, not the way back (L-BFGS-B's line
-    search then ends "ABNORMAL" at the first step). So phase I takes L-BFGS-B's exact-gradient steps
-    while they make progress and, where they stop short of feasibility, continues derivative-free
-    (Powell, cost-only passes) from its best point. Returns the best point found."""
+
+def phase1(prob: SetProblem, theta, lo, hi, settings: Settings, log: list, seed: int = 0) -> np.ndarray:
+    """Restore feasibility: minimise V(θ) = Σ max(h + slack, 0)² over S by CMA-ES (the ``cma``
+    package) in the box [lo, hi], one vmapped call of popsize × |S| runs per generation.
+
+    Members are ranked by V, and the feasible ones (V = 0) among themselves by F, ahead of every
+    infeasible one; the search ends with the first generation that has a feasible member and
+    returns its best. The initial step is σ0 = clip(max h, sigma_min, sigma): h is a log ratio and θ
+    a log gain, and at unit elasticity a violation of h needs a step of about h, so a start 100×
+    off searches widely while a point that a new scenario breaches by 1 % is repaired nearby
+    (keeping most of what the last phase II won; measured in docs/scenario_tuning.md).
+
+    Why derivative-free (docs/decisions.md §16): the breached side of the constraints is the cliff.
+    A plant past its barrier chatters on the clipped barrier term, and its tangents describe that
+    chatter, not the way back: L-BFGS-B on V with exact gradients ended "ABNORMAL" or stalled after
+    0–2 iterations in 6 of 8 phase I solves measured (docs/scenario_tuning.md), and the Powell
+    search that took over evaluated one θ at a time on 8–20 plants, a batch too small to use the
+    machine. A population ranks candidates by V only, so a cliff costs it nothing, and a generation
+    is one large batch. Returns θ itself if no member beats it."""
+    import cma  # noqa: PLC0415 (a runtime dependency; imported here so the library loads without the tuner)
+
     t0 = time.time()
-    sl = settings.slack
-    best = [np.asarray(theta, float), prob.hmax(theta)]  # the point of smallest max h seen by either method
-
-    def p(th):
-        if not np.all(np.isfinite(th)):
-            return float("inf")
-        hv = prob.h(th)
-        if hv.max() < best[1]:
-            best[0], best[1] = np.array(th, dtype=float), float(hv.max())
-        r = np.maximum(hv + sl, 0.0)
-        return float(r @ r)
-
-    def dp(th):
-        r = np.maximum(prob.h(th) + sl, 0.0)
-        return 2.0 * r @ prob.dh(th)
-
-    h0 = best[1]
-    res = so.minimize(p, theta, jac=dp, method="L-BFGS-B", bounds=list(zip(lo, hi)),
-                      options={"maxiter": settings.maxiter, "ftol": 1e-12, "gtol": 1e-10})
-    entry = {"phase": 1, "n": prob.n, "h_start": h0, "h_lbfgs": best[1], "nit": int(res.nit),
-             "message": str(res.message)}
-    if best[1] > -sl:
-        res2 = so.minimize(p, best[0], method="Powell", bounds=list(zip(lo, hi)),
-                           options={"maxfev": 50 * len(theta), "xtol": 1e-3, "ftol": 1e-10})
-        entry.update(powell_nfev=int(res2.nfev), powell_message=str(res2.message))
-    log.append({**entry, "h_end": best[1], "wall_s": time.time() - t0})
+    theta = np.clip(np.asarray(theta, float), lo, hi)
+    v0, f0, h0 = (x[0] for x in prob.many(theta[None]))
+    best = (theta, v0, f0, h0)
+    sigma0 = float(np.clip(h0, settings.sigma_min, settings.sigma))
+    entry = {"phase": 1, "n": prob.n, "h_start": float(h0), "sigma0": sigma0, "generations": 0, "evaluations": 0}
+    if v0 > 0:
+        es = cma.CMAEvolutionStrategy(theta, sigma0, {
+            "bounds": [list(lo), list(hi)], "popsize": settings.popsize, "seed": 1 + seed,
+            "maxiter": settings.generations, "verbose": -9, "tolfun": 0, "tolx": 1e-6})
+        while not es.stop():
+            pop = np.asarray(es.ask())
+            v, f, hm = prob.many(pop)
+            rank = np.where(v > 0, v, f - (np.max(f) + 1.0))  # feasible members first, by F
+            es.tell(list(pop), rank.tolist())
+            entry["generations"] += 1
+            entry["evaluations"] += len(pop)
+            i = int(np.argmin(rank))
+            if v[i] < best[1] or (v[i] == 0 and f[i] < best[2]):
+                best = (pop[i].copy(), v[i], f[i], hm[i])
+            if best[1] == 0:
+                break
+        entry["stop"] = "feasible" if best[1] == 0 else ",".join(sorted(es.stop()))
+    log.append({**entry, "h_end": float(best[3]), "v_end": float(best[1]), "f_end": float(best[2]),
+                "wall_s": time.time() - t0})
     return best[0]
 
 
 def phase2(prob: SetProblem, theta, lo, hi, settings: Settings, log: list) -> np.ndarray:
     """Lower F with every h ≤ 0: SLSQP with the objective gradient and the constraints' Jacobian, in the
     box. SLSQP judges steps by an ℓ1 merit function, so a step that breaches is shortened by its line
-    search. Returns its result if it is feasible and no worse, else θ."""
+    search. Returns its result if it is feasible and no worse; else the best feasible point it
+    evaluated (an SQP iterate may end 3e-4 outside after 30 feasible-side iterations: measured);
+    else θ."""
     t0 = time.time()
     f0 = prob.f(theta)
     res = so.minimize(prob.f, theta, jac=prob.df, method="SLSQP", bounds=list(zip(lo, hi)),
                       constraints=[{"type": "ineq", "fun": lambda th: -prob.h(th), "jac": lambda th: -prob.dh(th)}],
                       options={"maxiter": settings.maxiter, "ftol": settings.ftol})
     cand = np.asarray(res.x, float)
+    if prob.hmax(cand) > 0 or prob.f(cand) > f0:  # ended infeasible or worse: the best feasible point it evaluated
+        seen = prob.best_feasible()
+        cand = cand if seen is None else seen
     ok = prob.hmax(cand) <= 0 and prob.f(cand) <= f0
     log.append({"phase": 2, "n": prob.n, "f_start": f0, "f_end": prob.f(cand), "h_end": prob.hmax(cand),
                 "nit": int(res.nit), "message": str(res.message), "accepted": bool(ok), "wall_s": time.time() - t0})
     return cand if ok else np.asarray(theta, float)
 
 
-def solve_round(prob: SetProblem, theta, lo, hi, settings: Settings, log: list) -> np.ndarray:
-    """Phase I if θ breaches on S (up to two tries), then phase II if feasible."""
-    for _ in range(2):
-        if prob.hmax(theta) <= 0:
-            break
-        theta = phase1(prob, theta, lo, hi, settings, log)
+def solve_round(prob: SetProblem, theta, lower, upper, settings: Settings, log: list, seed: int = 0) -> np.ndarray:
+    """Phase I in the run's whole box if θ breaches on S, then phase II, if feasible, in the trust box
+    (half-width ``step_box``) around phase I's result: the trust region is for SQP's linearisation,
+    not for the search of a feasible point."""
+    if prob.hmax(theta) > 0:
+        theta = phase1(prob, theta, lower, upper, settings, log, seed=seed)
     if prob.hmax(theta) <= 0:
+        lo = np.maximum(lower, theta - settings.step_box)
+        hi = np.minimum(upper, theta + settings.step_box)
         theta = phase2(prob, theta, lo, hi, settings, log)
     return theta
 
@@ -609,26 +670,48 @@ def summary(v: dict) -> dict:
 STEP_METRICS = ("median_ise_mm2s", "p99_ise_mm2s", "max_peak_e1_mm", "max_s_over_rho")
 
 
+def nudged(case, values: dict, eps: float) -> dict:
+    """The same plants with their mass scaled by (1 + eps): an invisible change, for the chaos floor."""
+    m = np.asarray(values["m"], float) if "m" in values else np.full(_n(values), float(case.plant.m))
+    return {**values, "m": m * (1.0 + eps)}
+
+
 def step_check(case, param, config: SimConfig, settings: Settings, theta, plants: dict) -> dict:
-    """The reported metrics at ``config.dt`` and at a quarter of it on ``plants``: the largest relative
-    change (it must be ≤ ``dt_tol``) and whether any breach or kb violation appears or vanishes.
-    The per-plant worst change of ISE is reported beside it."""
+    """The reported metrics at ``config.dt`` and at a quarter of it on ``plants``, against the
+    **chaos floor**: the same metrics at ``config.dt`` on the same plants with their mass scaled by
+    1 ± ``CHAOS_EPS`` (1e-9). Passes if every metric moves with the step by at most
+    max(``dt_tol``, its floor) and no breach, kb violation or non-finite run appears or vanishes.
+
+    Why a floor (docs/scenario_tuning.md, "The step check and chaos"): the closed loop on these
+    plants is chaotic in its 16–20 s window. A 1e-12 relative change of one plant's mass moves its
+    ISE by 1.2 % (median over the 32 most active plants, tuned gains; 0.07 % for the paper's), and the
+    per-plant ISE does not settle as the step shrinks to 7.8 µs. No step makes such a number converge
+    to 1 %; what a user can check is that the step changes the reported statistics by no more than an
+    invisible change of the plant does. A change above the floor is the integrator's, and fails."""
     fine = dataclasses.replace(config, dt=config.dt / 4)
     s0 = dataclasses.replace(settings, stiffness=0.0)  # the stiffness is a constraint, not a metric
-    a = evaluator(case, param, config, s0).pool(theta, plants, settings.chunk)
+    coarse_ev = evaluator(case, param, config, s0)
+    a = coarse_ev.pool(theta, plants, settings.chunk)
     b = evaluator(case, param, fine, s0).pool(theta, plants, settings.chunk)
     sa, sb = summary(a), summary(b)
     rel = {k: abs(sa[k] - sb[k]) / max(abs(sb[k]), 1e-300) for k in STEP_METRICS}
+    floor = dict.fromkeys(STEP_METRICS, 0.0)
+    for eps in (CHAOS_EPS, -CHAOS_EPS):
+        sn = summary(coarse_ev.pool(theta, nudged(case, plants, eps), settings.chunk))
+        floor = {k: max(floor[k], abs(sn[k] - sa[k]) / max(abs(sa[k]), 1e-300)) for k in STEP_METRICS}
+    allowed = {k: max(settings.dt_tol, floor[k]) for k in STEP_METRICS}
     both = np.asarray(a["finite"], bool) & np.asarray(b["finite"], bool)
     with np.errstate(invalid="ignore", divide="ignore"):
         per = np.abs(a["ise"] - b["ise"]) / np.abs(b["ise"])
     worst = max(rel.values())
     same = all(sa[k] == sb[k] for k in ("violated", "breached", "nonfinite"))
     return {"dt": config.dt, "dt_fine": fine.dt, "n": _n(plants), "rel_change": rel, "worst": worst,
+            "chaos_floor": floor, "allowed": allowed,
+            "worst_over_allowed": max(rel[k] / allowed[k] for k in STEP_METRICS),
             "counts_coarse": {k: sa[k] for k in ("violated", "breached", "nonfinite")},
             "counts_fine": {k: sb[k] for k in ("violated", "breached", "nonfinite")},
             "per_plant_ise_worst": float(np.max(per[both])) if both.any() else float("nan"),
-            "passed": bool(worst <= settings.dt_tol and same)}
+            "passed": bool(all(rel[k] <= allowed[k] for k in STEP_METRICS) and same)}
 
 
 def heldout(case, param, config: SimConfig, settings: Settings, thetas: dict, plants: dict, progress=None) -> dict:
@@ -701,9 +784,7 @@ def tune(case, param: Parameterisation, config: SimConfig, spec: unc.Spec | None
         prob = SetProblem(ev, plants, settings, counter, n_obj=n_set)
         theta = restore_finite(prob, np.asarray(st.theta), [np.asarray(a) for a in st.anchors], st.log)
         st.anchors.append(theta.tolist())
-        lo = np.maximum(lower, theta - settings.step_box)
-        hi = np.minimum(upper, theta + settings.step_box)
-        theta = solve_round(prob, theta, lo, hi, settings, st.log)
+        theta = solve_round(prob, theta, lower, upper, settings, st.log, seed=st.round)
         hs = prob.vals(theta)["h"]
         row = {"round": st.round, "set_size": prob.n, "set_hmax": prob.hmax(theta), "set_f": prob.f(theta),
                "set_hmax_by": dict(zip(ev.constraint_names, hs.max(axis=0).tolist())),
@@ -758,11 +839,11 @@ def tune(case, param: Parameterisation, config: SimConfig, spec: unc.Spec | None
     checks, cfg = [], config
     for _ in range(1 + settings.refine):  # the reported numbers are taken where they have converged
         chk = step_check(case, param, cfg, settings, theta, chk_plants)
-        counter.value_plants += round(5 * chk["n"] * config.dt / cfg.dt)
+        counter.value_plants += round(7 * chk["n"] * config.dt / cfg.dt)
         checks.append(chk)
         say(f"[tune] step check on {chk['n']} plants, dt = {cfg.dt:g} s against {chk['dt_fine']:g} s: largest change "
-            f"{chk['worst']:.3g} ({'passed' if chk['passed'] else 'failed'}; limit {settings.dt_tol:g}, counts "
-            f"{chk['counts_coarse']} vs {chk['counts_fine']})")
+            f"{chk['worst']:.3g} ({'passed' if chk['passed'] else 'failed'}; limit max({settings.dt_tol:g}, chaos floor "
+            f"{max(chk['chaos_floor'].values()):.3g}), counts {chk['counts_coarse']} vs {chk['counts_fine']})")
         if chk["passed"]:
             break
         cfg = dataclasses.replace(cfg, dt=cfg.dt / 4)
