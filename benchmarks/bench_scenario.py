@@ -5,7 +5,10 @@
 Issue 12's target: value + Jacobian (6 gains, forward mode, every per-plant residual and constraint)
 ≤ 7× one cost evaluation, for 1 to 256 plants. Both passes are the tuner's own compiled functions
 (tuning.scenario.Evaluator), compiled before timing; the two are alternated, and the minimum of
-``--repeats`` is kept. Prints one JSON object (with the load average, since the machine may be shared).
+``--repeats`` is kept. Beside them, a cost-only pass on 7n plants (``value_7n_s``): as many lanes as
+the Jacobian pass carries (the primal and 6 tangents per plant), so ``jacobian / value_7n`` is what a
+tangent lane costs against a primal lane. Prints one JSON object (with the load average, since the
+machine may be shared).
 """
 
 from __future__ import annotations
@@ -50,7 +53,13 @@ def main(argv=None) -> dict:
         for _ in range(a.repeats):
             t0 = time.perf_counter(); ev.values(theta, plants); tv = min(tv, time.perf_counter() - t0)  # noqa: E702
             t0 = time.perf_counter(); ev.jacobian(theta, plants); tj = min(tj, time.perf_counter() - t0)  # noqa: E702
+        wide = sc.plant_values(spec, 0, np.arange((len(theta) + 1) * n))
+        ev.values(theta, wide)
+        t7 = float("inf")
+        for _ in range(a.repeats):
+            t0 = time.perf_counter(); ev.values(theta, wide); t7 = min(t7, time.perf_counter() - t0)  # noqa: E702
         rows.append({"plants": n, "value_s": tv, "value_and_jacobian_s": tj, "ratio": tj / tv,
+                     "value_7n_s": t7, "ratio_7n": t7 / tv, "jacobian_over_value_7n": tj / t7,
                      "first_call_value_s": tc_val, "first_call_jacobian_s": tc_jac})
         print(json.dumps(rows[-1]), flush=True)
     out = {"benchmark": "scenario_jacobian", "T": a.T, "dt": cfg.dt, "gains": len(theta),

@@ -1,6 +1,6 @@
 """Held-out summaries of the paper's gains and a gains file's, at the case's step and at a quarter of it.
 
-    python -m experiments.scenario_heldout GAINS.toml [--n 1000] [--out OUT.json] [--T 20]
+    python -m experiments.scenario_heldout GAINS.toml [--n 1000] [--out OUT.json] [--T 20] [--steps 2]
 
 N unseen plants of phajax/cases/paper_sim_uncertain.toml's uncertainty at seed + 100 (the tuner's
 held-out seed), cost only (tuning.scenario.heldout): median and p99 ISE, the largest peak |e1| and
@@ -28,6 +28,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--n", type=int, default=1000, help="held-out plants")
     ap.add_argument("--out", default=None, help="write the summaries here (JSON)")
     ap.add_argument("--T", type=float, default=None, help="horizon [s], window its last fifth (default: the case's)")
+    ap.add_argument("--steps", type=int, choices=(1, 2), default=2,
+                    help="2: the case's step and a quarter of it; 1: the case's step only")
     a = ap.parse_args(argv)
     lc = load(case_file("paper_sim_uncertain"))
     if a.T is not None:
@@ -41,7 +43,7 @@ def main(argv=None) -> dict:
     spec = unc.parse(lc.uncertainty, lc.case)
     plants = sc.plant_values(spec, sc.HELDOUT_OFFSET, np.arange(a.n))
     out = {}
-    for dt in (lc.config.dt, lc.config.dt / 4):
+    for dt in (lc.config.dt, lc.config.dt / 4)[: a.steps]:
         cfg = dataclasses.replace(lc.config, dt=dt)
         out[str(dt)] = sc.heldout(lc.case, param, cfg, s, th, plants)
         print(dt, json.dumps(out[str(dt)]), flush=True)

@@ -468,7 +468,8 @@ def _tune_scenario(args, loaded, raw, plan, out: Path) -> int:
                                        "settings": {k: getattr(s, k) for k in sorted(s.keys())},
                                        "rounds": st.rounds, "solves": st.log, "work": st.counter.as_dict(),
                                        "step_checks": res.step_checks, "eval_dt": res.eval_dt,
-                                       "set_size": res.set_size})
+                                       "set_size": res.set_size, "theta0": res.theta0.tolist(),
+                                       "theta": res.theta.tolist(), "found": st.found, "added": st.added})
     write_json(out / "heldout.json", {"seed_offset": scenario.HELDOUT_OFFSET, "dt": res.eval_dt,
                                        "gains": {"start": _gd(g0), "tuned": _gd(g1)}, **res.heldout})
     _tune_plots(loaded, None, g0, g1, out, rounds=st.rounds)
@@ -489,7 +490,8 @@ def _print_heldout(res, s, loaded, say=print):
         k = max(chk["rel_change"], key=lambda m: chk["rel_change"][m] / chk["allowed"][m])
         say(f"step check (dt = {chk['dt']:g} s against {chk['dt_fine']:g} s, {chk['n']} plants): {k} moved "
               f"{chk['rel_change'][k]:.2%}, {'passed' if chk['passed'] else 'failed'} (limit {s.dt_tol:.0%} or the "
-              f"chaos floor, the change from a 1e-9 nudge of each plant's mass: {chk['chaos_floor'][k]:.2%})")
+              f"chaos floor, the largest change from {chk['nudges']} nudges of 1e-9 to each plant's mass: "
+              f"{chk['chaos_floor'][k]:.2%})")
     chk = res.step_checks[-1]
     if res.eval_dt != loaded.config.dt:
         where = "where they have converged" if chk["passed"] else "the finest step checked, and they have NOT converged there"

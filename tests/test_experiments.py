@@ -165,6 +165,23 @@ def test_step_chaos_short_a_short_run_is_not_chaotic_and_converges_in_the_step(t
     assert json.loads((tmp_path / "c.json").read_text()) == json.loads(json.dumps(out))
 
 
+def test_scenario_vs_cma_short_compares_on_the_tuners_own_problem(tmp_path):
+    from experiments import scenario_vs_cma
+
+    case = tmp_path / "c.toml"
+    case.write_text('[sim]\nT = 0.2\nwindow = [0.1, 0.2]\n[uncertainty]\nseed = 5\n'
+                    'm = { dist = "uniform", low = 6.4, high = 9.6 }\n[tuning]\nsamples = 2\npool = 8\nrounds = 1\n'
+                    'maxiter = 2\nchunk = 8\nheldout = 0\ncheck_plants = 0\nrefine = 0\n')
+    assert cli_main(["tune", str(case), "--out", str(tmp_path / "t"), "--quiet"]) == 0
+    res = scenario_vs_cma.main([str(tmp_path / "t"), "--case", str(case), "--budget", "2", "--popsize", "4",
+                                "--out", str(tmp_path / "cma")])
+    rows = res["cma"]["rows"]
+    assert rows[-1]["sims"] >= 2 * res["tuner"]["sims"] > 0
+    assert all(a["best_f"] >= b["best_f"] for a, b in zip(rows, rows[1:]))  # best so far never worsens
+    assert np.isfinite(res["tuner"]["f"]) and res["tuner"]["hmax"] <= 0  # the tuner's end point is feasible
+    assert (tmp_path / "cma" / "vs_sims.png").exists() and (tmp_path / "cma" / "vs_wall.png").exists()
+
+
 def test_rig_grad_cost_short_times_both_gradients_and_they_agree(tmp_path):
     from experiments import rig_grad_cost
 

@@ -230,3 +230,13 @@ def test_the_short_experiment_writes_results(tmp_path):
     assert {"paper", "paper_start", "tuned"} <= set(run["heldout"])
     assert run["work"]["sim_equivalents"] > 0 and run["eval_dt"] > 0
     assert run["heldout"]["paper"] == res["runs"]["paper"]["heldout"]["paper_start"]
+
+
+def test_the_jacobian_benchmark_runs_short_and_reports_its_ratios():
+    from benchmarks import bench_scenario
+
+    out = bench_scenario.main(["--T", "0.1", "--sizes", "1,2", "--repeats", "1"])
+    assert [r["plants"] for r in out["rows"]] == [1, 2]
+    for r in out["rows"]:
+        assert r["ratio"] == pytest.approx(r["value_and_jacobian_s"] / r["value_s"])
+        assert r["jacobian_over_value_7n"] == pytest.approx(r["value_and_jacobian_s"] / r["value_7n_s"])

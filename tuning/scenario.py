@@ -119,6 +119,7 @@ class Settings:
     dt_tol: float = 0.01  # the quarter-step check: largest allowed relative change of a reported metric
     check_plants: int = 64  # most active pool plants re-simulated at a quarter step (besides S)
     refine: int = 1  # where the check fails, check again a quarter step finer (at most this many times)
+    nudges: int = 19  # the step check's chaos floor: invisible mass nudges (19: a rank test at 5 %; 0: none)
     ascent: int = 0  # worst-plant search: the most active pool plants ascended by gradient per round (0: off)
     ascent_steps: int = 4  # normalised gradient steps on the plant parameters (in the box's unit coordinates)
 
@@ -137,7 +138,7 @@ class Settings:
         _finite("ftol", self.ftol, 0.0, low_open=True)
         for k in ("samples", "pool", "rounds", "maxiter", "chunk", "popsize", "generations"):
             _positive_int(k, getattr(self, k))
-        for k in ("heldout", "add", "check_plants", "refine", "ascent", "ascent_steps"):
+        for k in ("heldout", "add", "check_plants", "refine", "ascent", "ascent_steps", "nudges"):
             _positive_int(k, getattr(self, k), 0)
 
     @classmethod
@@ -676,18 +677,27 @@ def nudged(case, values: dict, eps: float) -> dict:
     return {**values, "m": m * (1.0 + eps)}
 
 
+def nudges(k: int) -> list:
+    """The k relative mass nudges of the chaos floor: ±1e-9, ±2e-9, … (alternating signs)."""
+    return [CHAOS_EPS * (j // 2 + 1) * (-1) ** j for j in range(k)]
+
+
 def step_check(case, param, config: SimConfig, settings: Settings, theta, plants: dict) -> dict:
     """The reported metrics at ``config.dt`` and at a quarter of it on ``plants``, against the
-    **chaos floor**: the same metrics at ``config.dt`` on the same plants with their mass scaled by
-    1 ± ``CHAOS_EPS`` (1e-9). Passes if every metric moves with the step by at most
-    max(``dt_tol``, its floor) and no breach, kb violation or non-finite run appears or vanishes.
+    **chaos floor**: the same metrics at ``config.dt`` on the same plants with every plant's mass
+    scaled by 1 + ε, for ``nudges`` (19) invisible ε of about 1e-9. Passes if every metric moves with
+    the step by at most max(``dt_tol``, the largest change among the nudges) and no breach, kb
+    violation or non-finite run appears or vanishes. With 19 nudges this is a rank test at 5 %: if the
+    step's change were just another chaotic perturbation, it would exceed all 19 with probability
+    1/20. ``nudges = 0``: the plain ``dt_tol`` rule.
 
     Why a floor (docs/scenario_tuning.md, "The step check and chaos"): the closed loop on these
     plants is chaotic in its 16–20 s window. A 1e-12 relative change of one plant's mass moves its
-    ISE by 1.2 % (median over the 32 most active plants, tuned gains; 0.07 % for the paper's), and the
-    per-plant ISE does not settle as the step shrinks to 7.8 µs. No step makes such a number converge
-    to 1 %; what a user can check is that the step changes the reported statistics by no more than an
-    invisible change of the plant does. A change above the floor is the integrator's, and fails."""
+    ISE by 1.2 % (median over the 32 most active plants, gains tuned from the naive start; 0.07 % for
+    the paper's), and the per-plant ISE does not settle as the step shrinks to 7.8 µs. No step makes
+    such a number converge to 1 %; what a user can check is that the step changes the reported
+    statistics by no more than an invisible change of the plant does. A change above the floor is the
+    integrator's, and fails."""
     fine = dataclasses.replace(config, dt=config.dt / 4)
     s0 = dataclasses.replace(settings, stiffness=0.0)  # the stiffness is a constraint, not a metric
     coarse_ev = evaluator(case, param, config, s0)
@@ -696,7 +706,7 @@ def step_check(case, param, config: SimConfig, settings: Settings, theta, plants
     sa, sb = summary(a), summary(b)
     rel = {k: abs(sa[k] - sb[k]) / max(abs(sb[k]), 1e-300) for k in STEP_METRICS}
     floor = dict.fromkeys(STEP_METRICS, 0.0)
-    for eps in (CHAOS_EPS, -CHAOS_EPS):
+    for eps in nudges(settings.nudges):
         sn = summary(coarse_ev.pool(theta, nudged(case, plants, eps), settings.chunk))
         floor = {k: max(floor[k], abs(sn[k] - sa[k]) / max(abs(sa[k]), 1e-300)) for k in STEP_METRICS}
     allowed = {k: max(settings.dt_tol, floor[k]) for k in STEP_METRICS}
@@ -706,7 +716,7 @@ def step_check(case, param, config: SimConfig, settings: Settings, theta, plants
     worst = max(rel.values())
     same = all(sa[k] == sb[k] for k in ("violated", "breached", "nonfinite"))
     return {"dt": config.dt, "dt_fine": fine.dt, "n": _n(plants), "rel_change": rel, "worst": worst,
-            "chaos_floor": floor, "allowed": allowed,
+            "nudges": settings.nudges, "chaos_floor": floor, "allowed": allowed,
             "worst_over_allowed": max(rel[k] / allowed[k] for k in STEP_METRICS),
             "counts_coarse": {k: sa[k] for k in ("violated", "breached", "nonfinite")},
             "counts_fine": {k: sb[k] for k in ("violated", "breached", "nonfinite")},
@@ -839,7 +849,7 @@ def tune(case, param: Parameterisation, config: SimConfig, spec: unc.Spec | None
     checks, cfg = [], config
     for _ in range(1 + settings.refine):  # the reported numbers are taken where they have converged
         chk = step_check(case, param, cfg, settings, theta, chk_plants)
-        counter.value_plants += round(7 * chk["n"] * config.dt / cfg.dt)
+        counter.value_plants += round((5 + settings.nudges) * chk["n"] * config.dt / cfg.dt)
         checks.append(chk)
         say(f"[tune] step check on {chk['n']} plants, dt = {cfg.dt:g} s against {chk['dt_fine']:g} s: largest change "
             f"{chk['worst']:.3g} ({'passed' if chk['passed'] else 'failed'}; limit max({settings.dt_tol:g}, chaos floor "
