@@ -471,7 +471,8 @@ def _tune_scenario(args, loaded, raw, plan, out: Path) -> int:
                                        "set_size": res.set_size, "theta0": res.theta0.tolist(),
                                        "theta": res.theta.tolist(), "found": st.found, "added": st.added})
     write_json(out / "heldout.json", {"seed_offset": scenario.HELDOUT_OFFSET, "dt": res.eval_dt,
-                                       "gains": {"start": _gd(g0), "tuned": _gd(g1)}, **res.heldout})
+                                       "gains": {"start": _gd(g0), "tuned": _gd(g1)}, **res.heldout,
+                                       "scenario_bound": res.scenario_bound})
     _tune_plots(loaded, None, g0, g1, out, rounds=st.rounds)
     (out / "checkpoint.json").unlink(missing_ok=True)
     _print_heldout(res, s, loaded, lambda *lines: _say(args, *lines))
@@ -519,6 +520,11 @@ def _print_heldout(res, s, loaded, say=print):
             continue
         say(f"{label + ' (95% CI)':22s} {count(h['start'], k):>26s} {count(h['tuned'], k):>26s}")
     say(f"{'non-finite runs':22s} {h['start']['nonfinite']:>26d} {h['tuned']['nonfinite']:>26d}")
+    b = res.scenario_bound
+    if b:
+        say(f"scenario bound: the tuned gains satisfy all {b['n']} i.i.d. training and pool plants and are reproduced "
+            f"from {b['k']} of them, so their violation probability is <= {b['epsilon']:.3g} at 95 % (compression "
+            "bound, no convexity needed; the held-out interval above is tighter)")
     t, a = h["tuned"], h["start"]
     bad = t["violated"] + (t["breached"] if loaded.controller == "spc" else 0) + t["nonfinite"]
     ratio = t["median_ise_mm2s"] / a["median_ise_mm2s"]

@@ -51,3 +51,18 @@ def describe(x: np.ndarray) -> dict:
         return {"mean": None, "median": None, "p95": None, "p99": None, "max": None}
     return {"mean": float(np.mean(x)), "median": float(np.median(x)), "p95": float(np.percentile(x, 95)),
             "p99": float(np.percentile(x, 99)), "max": float(np.max(x))}
+
+
+def compression_bound(n: int, k: int, beta: float = 0.05) -> float:
+    """Scenario-theory bound on the violation probability of a decision that satisfies all of n
+    i.i.d. scenarios and is reproduced from k of them (a compression set of data-dependent size):
+    with confidence ≥ 1 − β, P(violation) ≤ ε(k) = 1 − (β / (n·C(n, k)))^(1/(n − k))
+    (Campi & Garatti 2018, "Wait-and-judge scenario optimization", and Margellos, Prandini & Lygeros
+    2015: P^n{V > ε} ≤ C(n, k)(1 − ε)^(n − k) for a fixed k, with β spread over the n possible k).
+    It needs no convexity; it is looser than a held-out test on as many independent plants."""
+    if not (isinstance(n, int) and isinstance(k, int)) or n <= 0 or not 0 <= k < n:
+        raise ValueError(f"compression_bound: need integers 0 <= k < n, got k={k!r}, n={n!r}")
+    if not 0.0 < beta < 1.0:
+        raise ValueError(f"compression_bound: beta = {beta!r} must be in (0, 1)")
+    log_c = math.lgamma(n + 1) - math.lgamma(k + 1) - math.lgamma(n - k + 1)
+    return float(-math.expm1((math.log(beta) - math.log(n) - log_c) / (n - k)))

@@ -151,3 +151,18 @@ def test_fixed_and_truncation_bounds_hold():
     assert np.all(np.abs(v["beta_e"] - d["beta_e"].a) <= t * d["beta_e"].b * (1 + 1e-12))
     assert np.all(np.abs(np.log(v["Ct"]) - d["Ct"].a) <= t * d["Ct"].b * (1 + 1e-12))
     assert math.isclose(np.median(v["Ct"]), math.exp(d["Ct"].a), rel_tol=0.03)
+
+
+def test_the_compression_bound_solves_its_defining_equation_exactly():
+    """ε(k) = 1 − (β / (n·C(n, k)))^(1/(n − k)) is where n·C(n, k)·(1 − ε)^(n − k) = β, checked with exact
+    integer binomials (math.comb) rather than the log-gamma the function uses; it grows with k."""
+    import math
+
+    from phajax.stats import compression_bound
+
+    for n, k in ((100, 0), (1008, 16), (1008, 40), (50, 7)):
+        eps = compression_bound(n, k, 0.05)
+        assert n * math.comb(n, k) * (1 - eps) ** (n - k) == pytest.approx(0.05, rel=1e-9)
+    assert compression_bound(1008, 8) < compression_bound(1008, 16) < compression_bound(1008, 32) < 1
+    with pytest.raises(ValueError, match="k=5, n=5"):
+        compression_bound(5, 5)

@@ -60,7 +60,7 @@ from phajax.batches import metrics_fn
 from phajax.errors import CaseError
 from phajax.simulate import SimConfig, init, prepare, rhs
 from phajax.stability import RK4_REAL_BOUND
-from phajax.stats import clopper_pearson
+from phajax.stats import clopper_pearson, compression_bound
 
 from .parameterisation import Parameterisation
 
@@ -744,6 +744,20 @@ class Result:
     eval_dt: float  # the step of the reported (held-out) numbers: the case's, or finer where it did not converge
     set_size: int
     wall_s: float
+    scenario_bound: dict | None = None  # Campi–Garatti compression bound, where the run allows it
+
+
+def bound_for(st: State, n_set: int, pool: int, settings: Settings) -> dict | None:
+    """The scenario-theory bound for a finished run: the result satisfies all n = |S0| + pool i.i.d.
+    scenarios (the pool's last pass found none violating) and the run is reproduced from the k plants
+    of S (running it with the pool cut to the added plants picks the same plants in the same rounds,
+    the solvers being deterministic). None when that does not hold: the run stopped with pool
+    plants violating, or the worst-plant search added plants that are not i.i.d. draws."""
+    if not st.done or st.found or pool == 0 or n_set <= 1:
+        return None
+    n, k = n_set + pool, n_set + len(st.added)
+    return {"n": n, "k": k, "beta": 0.05, "epsilon": compression_bound(n, k, 0.05),
+            "kind": "compression (Campi & Garatti 2018; Margellos, Prandini & Lygeros 2015)"}
 
 
 def _scenarios(base: dict, pool: dict | None, st: State) -> dict:
@@ -868,4 +882,4 @@ def tune(case, param: Parameterisation, config: SimConfig, spec: unc.Spec | None
     if progress:
         progress(total, total, "held-out check")
     return Result(theta, theta0, gains_dict(param, theta, ev), st, checks, held, eval_cfg.dt, _n(plants),
-                  time.time() - t_start)
+                  time.time() - t_start, bound_for(st, n_set, settings.pool if pool is not None else 0, settings))
