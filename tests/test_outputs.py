@@ -169,3 +169,15 @@ def test_sample_json_matches_the_schema(runs):
     check_provenance(s["provenance"], "spc", 4)
     with np.load(runs / "mc" / "samples.npz") as z:
         assert s["metrics"]["max_mm"] == float(z["max_mm"][3])  # the replay is bit-identical
+
+
+def test_tune_history_and_heldout_json_match_the_schema(tmp_path):
+    case = tmp_path / "c.toml"
+    case.write_text(CASE + "[tuning]\nsamples = 2\npool = 8\nrounds = 1\nmaxiter = 2\nchunk = 8\nheldout = 8\n"
+                           "check_plants = 2\nrefine = 0\nnudges = 2\n")
+    assert main(["tune", str(case), "--out", str(tmp_path / "t"), "-q"]) == 0
+    hist = json.loads((tmp_path / "t" / "history.json").read_text())
+    check_json(hist, "tune (scenario): `history.json`")
+    held = json.loads((tmp_path / "t" / "heldout.json").read_text())
+    check_json(held, "tune (scenario): `heldout.json`")
+    assert held["tuned"]["n"] == 8 and set(held["gains"]["tuned"]) == {"k1", "k2", "h1", "h2", "rho", "r"}
