@@ -81,6 +81,9 @@ def run(tune_dir, budget: float = 10.0, popsize: int = 16, seed: int = 0, sigma:
         rows.append({"sims": sims, "wall_s": time.perf_counter() - t0, "best_f": best_f})
         if len(rows) % 20 == 0:
             say(f"[cma] {sims:.0f} / {limit:.0f} sim-eq, best feasible F {best_f:.4g} (tuner {tuner_f:.4g})")
+            if out:
+                Path(out).mkdir(parents=True, exist_ok=True)
+                (Path(out) / "cma_partial.json").write_text(json.dumps({"tuner_f": tuner_f, "rows": rows}))
     res = {"tuner": {"sims": tuner_sims, "f": tuner_f, "hmax": tuner_h, "wall_s": hist["rounds"][-1]["wall_s"],
                      "set_size": prob.n},
            "cma": {"budget_x": budget, "popsize": popsize, "seed": seed, "sigma": sigma, "rows": rows,

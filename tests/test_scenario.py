@@ -100,9 +100,10 @@ def test_the_stiffness_bound_separates_converged_from_unstable_runs(setup):
     assert lam_bad > 2.785 and rel_bad > 0.5, out
 
 
-def test_the_solver_returns_a_point_feasible_when_resimulated(setup):
+@pytest.mark.parametrize("solver", ["slsqp", "cma"])
+def test_the_solver_returns_a_point_feasible_when_resimulated(setup, solver):
     lc, spec, ev, theta0, plants = setup
-    s = sc.Settings(maxiter=6)
+    s = sc.Settings(maxiter=6, solver=solver)
     prob = sc.SetProblem(ev, plants, s, sc.Counter(), n_obj=2)
     assert prob.hmax(theta0) <= 0, "this test starts feasible"
     log = []
@@ -195,7 +196,7 @@ def test_the_step_check_fails_where_the_step_moves_a_metric_beyond_the_floor(set
     ({"margin": 1.0}, "tuning.margin"), ({"margin": -0.1}, "tuning.margin"), ({"measure": "median"}, "tuning.measure"),
     ({"constraint": "hard"}, "tuning.constraint"), ({"samples": 0}, "tuning.samples"), ({"pool": 0}, "tuning.pool"),
     ({"stiffness": 3.0}, "tuning.stiffness"), ({"alpha": float("nan")}, "tuning.alpha"), ({"rounds": 1.5}, "tuning.rounds"),
-    ({"popsize": 0}, "tuning.popsize"), ({"sigma": 0.0}, "tuning.sigma"), ({"generations": -1}, "tuning.generations"),
+    ({"popsize": 0}, "tuning.popsize"), ({"solver": "bfgs"}, "tuning.solver"), ({"sigma": 0.0}, "tuning.sigma"), ({"generations": -1}, "tuning.generations"),
 ])
 def test_a_bad_setting_is_refused_naming_the_key(kw, key):
     with pytest.raises(CaseError, match=key.replace(".", r"\.")):

@@ -47,6 +47,7 @@ import json
 import math
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import jax
@@ -66,6 +67,7 @@ from .parameterisation import Parameterisation
 
 MEASURES = ("mean", "logmean", "cvar")
 CONSTRAINTS = ("soft", "exact")
+SOLVERS = ("slsqp", "cma")
 NONFINITE_H = 10.0  # a non-finite run's constraint value: flat, and worse than any finite breach (log ratio
 # 10 ≈ 2e4×; breached runs measured up to ~5), so no solver prefers a diverged run to a breached one
 NONFINITE_LOGISE = 20.0  # a non-finite run's log(ISE in mm²·s)
@@ -113,6 +115,8 @@ class Settings:
     popsize: int = 16  # phase I: CMA-ES population (one vmapped call of popsize × |S| runs per generation)
     sigma: float = 1.0  # phase I: CMA-ES initial step in θ at most (log gain; 1.0 ≈ a factor e) ...
     sigma_min: float = 0.05  # ... and at least (σ0 = the start's largest h, clipped to these)
+    solver: str = "slsqp"  # phase II: "slsqp" (exact Jacobians) or "cma" (CMA-ES, cost-only populations)
+    sigma_phase2: float = 0.3  # phase II with solver = "cma": the initial step in θ
     generations: int = 40  # phase I: at most this many CMA-ES generations per round
     ftol: float = 1e-4
     chunk: int = 250  # plants per vmapped call on the pool and held-out sets
@@ -126,13 +130,15 @@ class Settings:
     def __post_init__(self):
         if self.measure not in MEASURES:
             raise CaseError(f"tuning.measure = {self.measure!r}: must be one of {', '.join(MEASURES)}")
+        if self.solver not in SOLVERS:
+            raise CaseError(f"tuning.solver = {self.solver!r}: must be one of {', '.join(SOLVERS)}")
         if self.constraint not in CONSTRAINTS:
             raise CaseError(f"tuning.constraint = {self.constraint!r}: must be one of {', '.join(CONSTRAINTS)}")
         _finite("margin", self.margin, 0.0, 1.0, high_open=True)
         _finite("alpha", self.alpha, 0.0, 1.0, low_open=True, high_open=True)
         _finite("stiffness", self.stiffness, 0.0, RK4_REAL_BOUND)
         _finite("u_max", self.u_max, 0.0)
-        for k in ("box", "step_box", "dt_tol", "sigma", "sigma_min"):
+        for k in ("box", "step_box", "dt_tol", "sigma", "sigma_min", "sigma_phase2"):
             _finite(k, getattr(self, k), 0.0, low_open=True)
         _finite("slack", self.slack, 0.0, 1.0)
         _finite("ftol", self.ftol, 0.0, low_open=True)
@@ -448,14 +454,14 @@ class SetProblem:
                     best, fb = np.frombuffer(k, dtype=float).copy(), f
         return best
 
-    def many(self, thetas):
-        """(V, F) of a population (P, d) on S in one vmapped call: V = :func:`violation` of each member's
-        constraints, F its measure."""
+    def many(self, thetas, slack: float | None = None):
+        """(V, F, max h) of a population (P, d) on S in one vmapped call: V = :func:`violation` of each
+        member's constraints (with ``slack``, default the setting's), F its measure."""
         thetas = np.asarray(thetas, dtype=float)
         v = self.ev.values_many(thetas, self.plants)
         self.count.value_plants += self.n * len(thetas)
         self.count.value_calls += 1
-        viol = violation(v["h"].reshape(len(thetas), -1), self.s.slack)
+        viol = violation(v["h"].reshape(len(thetas), -1), self.s.slack if slack is None else slack)
         f = np.array([measure_value(row[: self.n_obj], self.s) for row in v["logise"]])
         return viol, f, v["h"].reshape(len(thetas), -1).max(axis=1)
 
@@ -555,6 +561,36 @@ def phase2(prob: SetProblem, theta, lo, hi, settings: Settings, log: list) -> np
     return cand if ok else np.asarray(theta, float)
 
 
+def phase2_cma(prob: SetProblem, theta, lo, hi, settings: Settings, log: list, seed: int = 0) -> np.ndarray:
+    """``solver = "cma"``: lower F with every h ≤ 0 by CMA-ES in the trust box, feasible members ranked
+    by F ahead of every infeasible one (by V), ``maxiter`` generations of ``popsize`` (at the measured
+    Jacobian ratio of about 16, the same simulation budget as ``maxiter`` SLSQP iterations).
+    Returns the best feasible member seen, or θ if none beats it."""
+    import cma  # noqa: PLC0415
+
+    t0 = time.time()
+    theta = np.asarray(theta, float)
+    f0 = prob.f(theta)
+    best = (theta, f0)
+    es = cma.CMAEvolutionStrategy(theta, settings.sigma_phase2, {
+        "bounds": [list(lo), list(hi)], "popsize": settings.popsize, "seed": 101 + seed,
+        "maxiter": settings.maxiter, "verbose": -9, "tolfun": 1e-6, "tolx": 1e-6})
+    gens = 0
+    while not es.stop():
+        pop = np.asarray(es.ask())
+        v, f, _ = prob.many(pop, slack=0.0)
+        es.tell(list(pop), np.where(v > 0, 1e3 + v, f).tolist())
+        gens += 1
+        ok = np.flatnonzero(v == 0)
+        if ok.size and f[ok].min() < best[1]:
+            i = ok[np.argmin(f[ok])]
+            best = (pop[i].copy(), float(f[i]))
+    log.append({"phase": 2, "solver": "cma", "n": prob.n, "f_start": f0, "f_end": best[1], "h_end": prob.hmax(best[0]),
+                "generations": gens, "message": ",".join(sorted(es.stop())), "accepted": best[1] < f0,
+                "wall_s": time.time() - t0})
+    return best[0]
+
+
 def solve_round(prob: SetProblem, theta, lower, upper, settings: Settings, log: list, seed: int = 0) -> np.ndarray:
     """Phase I in the run's whole box if θ breaches on S, then phase II, if feasible, in the trust box
     (half-width ``step_box``) around phase I's result: the trust region is for SQP's linearisation,
@@ -564,7 +600,8 @@ def solve_round(prob: SetProblem, theta, lower, upper, settings: Settings, log: 
     if prob.hmax(theta) <= 0:
         lo = np.maximum(lower, theta - settings.step_box)
         hi = np.minimum(upper, theta + settings.step_box)
-        theta = phase2(prob, theta, lo, hi, settings, log)
+        solve = phase2 if settings.solver == "slsqp" else partial(phase2_cma, seed=seed)
+        theta = solve(prob, theta, lo, hi, settings, log)
     return theta
 
 
