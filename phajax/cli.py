@@ -799,7 +799,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--resume", action="store_true", help="continue an interrupted run from its checkpoint")
     t.set_defaults(func=_cmd_tune)
 
-    k = sub.add_parser("calibrate",
+    k = sub.add_parser("calibrate", parents=[quiet],
                        help="fit case keys to measured runs (CSV) by least squares: calibrated.toml, fit.json, plots",
                        description="Fit keys of a rig case to measured runs (run files, phajax/runs.py) by least "
                                    "squares, replaying the controller (or, with --open-loop, driving the plant with "

@@ -51,6 +51,7 @@ def test_every_case_command_has_set_quiet_and_out_convention():
     for name in ("simulate", "montecarlo", "tune", "conditions"):
         opts = {o for a in subs[name]._actions for o in a.option_strings}
         assert {"--set", "--quiet", "--gains"} <= opts, name
+    assert "--quiet" in {o for a in subs["calibrate"]._actions for o in a.option_strings}
     for name in ("simulate", "montecarlo", "tune", "reproduce"):
         out = next(a for a in subs[name]._actions if "--out" in a.option_strings)
         assert not out.required, name  # one convention: optional, default out/<command>

@@ -484,6 +484,8 @@ def run_cli(args) -> int:
     write_text(out / "calibrated.toml", calibrated_toml(prob, f.values, args.case, out, f.stderr,
                                                         reliable=f.identifiability["tangent_check"]["smooth"]))
     plots(prob, sims, out)
+    if getattr(args, "quiet", False):
+        return 0
     bad = [k for k, v in f.identifiability["keys"].items() if not v["identifiable"]]
     for k in f.names:
         se = f.stderr[k]
