@@ -102,6 +102,8 @@ def run(tune_dir, budget: float = 10.0, popsize: int = 16, seed: int = 0, sigma:
 
 
 def plot(res, out: Path):
+    from matplotlib.ticker import NullFormatter
+
     from phajax import plotstyle as ps
 
     rows = [r for r in res["cma"]["rows"] if np.isfinite(r["best_f"])]
@@ -113,7 +115,9 @@ def plot(res, out: Path):
         ax.plot([t["sims" if key == "sims" else "wall_s"]], [np.exp(t["f"])], "o", label="scenario tuner (end)")
         ax.set_xscale("log")
         ax.set_yscale("log")
-        ps.label(ax, x=label if "[" in label else f"{label} [runs]", y="geometric-mean ISE on the training plants [mm²·s]")
+        ax.xaxis.set_minor_formatter(NullFormatter())
+        ps.label(ax, x=label if "[" in label else f"{label} [runs]", y="training ISE, geo. mean [mm²·s]",
+                 title="best feasible F on the tuner's final scenario set")
         ps.legend(ax)
         ps.save(fig, out / name)
 
