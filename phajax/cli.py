@@ -531,7 +531,9 @@ def _print_heldout(res, s, loaded, say=print):
     if bad == 0 and chk["passed"]:
         say(f"verdict: the tuned gains held kb{' and the barrier' if loaded.controller == 'spc' else ''} on all {n} "
               f"unseen plants (violation probability <= {t['violated_ci95'][1]:.2g} at 95 %) with median ISE "
-              f"{ratio:.3g}x the start's, and their metrics are converged in the step.")
+              f"{ratio:.3g}x the start's; the quarter-step check passed on {chk['n']} plants (median and p99 ISE, "
+              f"peaks, counts; not each plant's ISE, which the loop's chaos and the step move by several %: "
+              f"docs/scenario_tuning.md).")
     else:
         why = []
         if bad:
