@@ -743,9 +743,14 @@ def step_check(case, param, config: SimConfig, settings: Settings, theta, plants
     sa, sb = summary(a), summary(b)
     rel = {k: abs(sa[k] - sb[k]) / max(abs(sb[k]), 1e-300) for k in STEP_METRICS}
     floor = dict.fromkeys(STEP_METRICS, 0.0)
-    for eps in nudges(settings.nudges):
-        sn = summary(coarse_ev.pool(theta, nudged(case, plants, eps), settings.chunk))
-        floor = {k: max(floor[k], abs(sn[k] - sa[k]) / max(abs(sa[k]), 1e-300)) for k in STEP_METRICS}
+    eps = nudges(settings.nudges)
+    if eps:  # every nudged copy of the plants in one batched pass, then one summary per nudge
+        n = _n(plants)
+        copies = [nudged(case, plants, e) for e in eps]
+        allv = coarse_ev.pool(theta, {k: np.concatenate([c[k] for c in copies]) for k in copies[0]}, settings.chunk)
+        for j in range(len(eps)):
+            sn = summary({k: v[j * n:(j + 1) * n] for k, v in allv.items()})
+            floor = {k: max(floor[k], abs(sn[k] - sa[k]) / max(abs(sa[k]), 1e-300)) for k in STEP_METRICS}
     allowed = {k: max(settings.dt_tol, floor[k]) for k in STEP_METRICS}
     both = np.asarray(a["finite"], bool) & np.asarray(b["finite"], bool)
     with np.errstate(invalid="ignore", divide="ignore"):
