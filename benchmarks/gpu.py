@@ -165,8 +165,10 @@ def main(argv=None):
     ap.add_argument("--budget-s", type=float, default=270.0, help="start nothing after this many seconds")
     ap.add_argument("--out", default="gpu_bench.json")
     a = ap.parse_args(argv)
-    full = dict(sizes="10000,100000,1000000", chunk=100000, T=1.0, grad_plants="64,1024", grad_T=20.0,
-                mc_samples=100000, mc_T=20.0, mc_chunk=100000)
+    from phajax.runner import GPU_CHUNK
+
+    full = dict(sizes="10000,100000,1000000", chunk=GPU_CHUNK, T=1.0, grad_plants="64,1024", grad_T=20.0,
+                mc_samples=100000, mc_T=20.0, mc_chunk=GPU_CHUNK)  # montecarlo's own default chunk on a GPU
     small = dict(sizes="64,256,1024", chunk=512, T=0.1, grad_plants="4,16", grad_T=0.5,
                  mc_samples=256, mc_T=0.2, mc_chunk=64)
     preset = small if a.small else full

@@ -389,7 +389,7 @@ def load(path: str | Path, gains: str | Path | None = None, *, check_step: bool 
     return parse(raw, check_step=check_step)
 
 
-def _toml_value(v) -> str:
+def toml_value(v) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, int):
@@ -399,9 +399,9 @@ def _toml_value(v) -> str:
     if isinstance(v, str):
         return json.dumps(v, ensure_ascii=False)  # a TOML basic string
     if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
     if isinstance(v, dict):
-        return "{ " + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + " }"
+        return "{ " + ", ".join(f"{_toml_key(k)} = {toml_value(x)}" for k, x in v.items()) + " }"
     raise TypeError(f"to_toml: {type(v).__name__} is not a TOML value")
 
 
@@ -412,12 +412,12 @@ def _toml_key(k: str) -> str:
 def to_toml(raw: dict) -> str:
     """A case's tables as TOML text (top-level values first, then one ``[table]`` each; deeper tables
     inline). ``tomllib.loads(to_toml(raw)) == raw`` for any dict TOML can hold."""
-    top = [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in raw.items() if not isinstance(v, dict)]
+    top = [f"{_toml_key(k)} = {toml_value(v)}" for k, v in raw.items() if not isinstance(v, dict)]
     lines = top + ([""] if top else [])
     for k, v in raw.items():
         if isinstance(v, dict):
             lines.append(f"[{_toml_key(k)}]")
-            lines += [f"{_toml_key(kk)} = {_toml_value(vv)}" for kk, vv in v.items()]
+            lines += [f"{_toml_key(kk)} = {toml_value(vv)}" for kk, vv in v.items()]
             lines.append("")
     return "\n".join(lines)
 

@@ -249,19 +249,29 @@ def _cmd_montecarlo(args) -> int:
         raise CaseError(f"--beta = {args.beta!r}: must be in (0, 1)")
     envelope = whole("--envelope", args.envelope, lo=0, hi=10_001)
     seed = _seed("--seed", args.seed)
+    if args.distributed_auto and (args.coordinator is not None or args.num_processes is not None):
+        raise CaseError("--distributed-auto: the cluster gives the coordinator and ranks; do not also give "
+                        "--coordinator/--num-processes")
     multi = args.num_processes is not None and args.num_processes > 1
-    mc.normalise_chunk(args.chunk)
+    if args.chunk is not None:
+        mc.normalise_chunk(args.chunk)
     if args.num_processes is not None:
         positive_whole("--num-processes", args.num_processes)
     if multi:
         if args.coordinator is None or args.process_id is None:
             raise CaseError("--num-processes > 1 needs --coordinator host:port and --process-id")
         whole("--process-id", args.process_id, lo=0, hi=args.num_processes)
+    ids = _device_ids(args.local_device_ids)
     out = _out(args)
     raw = _raw(args)  # reads files only; nothing of JAX yet
-    if multi:  # before anything touches a JAX backend (building the case does)
+    if multi or args.distributed_auto:  # before anything touches a JAX backend (building the case does)
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
-        jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+        if args.distributed_auto:  # SLURM, Open MPI, Kubernetes, Cloud TPU: jax finds the peers itself
+            jax.distributed.initialize(local_device_ids=ids)
+        else:
+            jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id, local_device_ids=ids)
+        multi = jax.process_count() > 1
+    devices = _local_devices(ids)
     loaded = case_parse(raw)
     spec = unc.parse(loaded.uncertainty, loaded.case, require=True)
     if seed is not None:
@@ -271,16 +281,45 @@ def _cmd_montecarlo(args) -> int:
     if spec.method == "lhs" and n > MAX_LHS_SAMPLES:
         raise CaseError(f"--samples = {n}: a Latin hypercube of more than 2^24 samples is refused (it permutes all "
                         f"N per parameter); use --method random")
-    chunk = mc.normalise_chunk(args.chunk)
-    runner = mc.Runner(loaded, spec, n, chunk, tuple(jax.local_devices()))
+    chunk = mc.normalise_chunk(args.chunk if args.chunk is not None else mc.default_chunk(devices[0]))
+    runner = mc.Runner(loaded, spec, n, chunk, devices)
     need, have, where = _memory(runner)
     if need > 0.7 * have:
-        raise CaseError(f"--chunk = {args.chunk}: one chunk needs {need / 2**30:.1f} GiB, more than 70 % of "
+        raise CaseError(f"--chunk = {chunk}: one chunk needs {need / 2**30:.1f} GiB, more than 70 % of "
                         f"{where}'s {have / 2**30:.1f} GiB; use a smaller --chunk")
     from .io import OutputLock
 
     with OutputLock(out, f"montecarlo_p{jax.process_index()}of{jax.process_count()}"):
         return _montecarlo_run(args, loaded, raw, spec, n, chunk, runner, out, envelope, multi)
+
+
+def _device_ids(text):
+    """``--local-device-ids 0,2`` as a tuple of ints (None when not given)."""
+    if text is None:
+        return None
+    try:
+        ids = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise CaseError(f"--local-device-ids = {text!r}: must be device numbers separated by commas, e.g. 0,1") from None
+    if not ids or min(ids) < 0 or len(set(ids)) != len(ids):
+        raise CaseError(f"--local-device-ids = {text!r}: must be distinct device numbers >= 0, e.g. 0,1")
+    return ids
+
+
+def _local_devices(ids) -> tuple:
+    """This process's devices: all local ones, or those ``--local-device-ids`` names (one process per
+    GPU: ``--local-device-ids I``)."""
+    import jax
+
+    have = jax.local_devices()
+    if ids is None:
+        return tuple(have)
+    by_id = {d.id: d for d in have}
+    missing = [i for i in ids if i not in by_id]
+    if missing:
+        raise CaseError(f"--local-device-ids: no local device {missing[0]}; this process has "
+                        f"{', '.join(str(d.id) for d in have)} ({have[0].platform})")
+    return tuple(by_id[i] for i in ids)
 
 
 def _memory(runner) -> tuple:
@@ -338,7 +377,7 @@ def _montecarlo_run(args, loaded, raw, spec, n, chunk, runner, out, envelope, mu
     kb_mm = float(loaded.case.kb) * 1e3
     summary = mc.summarize(res, spec, kb_mm, beta=args.beta)
     summary.update({"controller": loaded.controller, "chunk_per_device": chunk,
-                    "devices_per_process": len(jax.local_devices()), "processes": procs})
+                    "devices_per_process": len(runner.devices), "processes": procs})
     ranked = mc.influence(res)
     summary["influence_spearman_peak"] = dict(ranked)
     prov = provenance(loaded, raw, seed=spec.seed)
@@ -402,8 +441,13 @@ def _default_case() -> Path:
 def _cmd_calibrate(args) -> int:
     from tuning.calibrate import run_cli  # the command's body (docs/calibration.md)
 
+    from . import case as case_mod
+
     _out(args)  # checked before any work, as for every command
-    return run_cli(args)
+    changed = case_mod.override({}, args.set)  # what the command line changed, for calibrated.toml
+    if args.gains:
+        changed["controller"] = case_mod.with_gains({}, case_mod.read_toml(args.gains, "gains file"))["controller"]
+    return run_cli(args, _raw(args), changed)
 
 
 def _cmd_tune(args) -> int:
@@ -756,7 +800,9 @@ def build_parser() -> argparse.ArgumentParser:
     fmt_opt(m, "samples")
     m.add_argument("--seed", type=int, default=None, help="overrides [uncertainty] seed (0 <= seed < 2^32)")
     m.add_argument("--method", choices=["random", "lhs"], default=None, help="overrides [uncertainty] method")
-    m.add_argument("--chunk", type=int, default=256, help="samples per device per call (rounded up to a multiple of 8)")
+    m.add_argument("--chunk", type=int, default=None,
+                   help="samples per device per call, rounded up to a multiple of 8 (default: 256 on CPU devices, "
+                        "100000 on a GPU; replaying a sample alone needs the same value)")
     m.add_argument("--beta", type=float, default=1e-3, help="confidence parameter of the scenario bound, in (0, 1)")
     m.add_argument("--resume", action="store_true", help="continue from the chunks an interrupted run finished")
     m.add_argument("--envelope", type=int, default=64, metavar="K",
@@ -767,6 +813,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="multi-host: number of processes sharing the run")
     m.add_argument("--process-id", type=int, default=None, metavar="I",
                    help="multi-host: this process's rank, 0 <= I < P")
+    m.add_argument("--distributed-auto", action="store_true",
+                   help="multi-host on a cluster jax detects (SLURM, Open MPI, ...): jax.distributed.initialize() "
+                        "finds the coordinator and ranks itself (docs/gpu.md)")
+    m.add_argument("--local-device-ids", default=None, metavar="I[,J...]",
+                   help="run on these local devices only (one process per GPU: --local-device-ids I); all by default")
     m.set_defaults(func=_cmd_montecarlo)
 
     r = sub.add_parser("reproduce", parents=[quiet],
@@ -801,7 +852,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--resume", action="store_true", help="continue an interrupted run from its checkpoint")
     t.set_defaults(func=_cmd_tune)
 
-    k = sub.add_parser("calibrate", parents=[quiet],
+    k = sub.add_parser("calibrate", parents=[case, quiet],
                        help="fit case keys to measured runs (CSV) by least squares: calibrated.toml, fit.json, plots",
                        description="Fit keys of a rig case to measured runs (run files, phajax/runs.py) by least "
                                    "squares, replaying the controller (or, with --open-loop, driving the plant with "

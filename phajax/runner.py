@@ -54,6 +54,16 @@ def metric_arrays(m) -> dict:
     return out
 
 
+CPU_CHUNK = 256  # per device: fills the vector lanes of a core and keeps a chunk's results small
+GPU_CHUNK = 100_000  # per device: a GPU needs tens of thousands of lanes in flight (not yet measured on one)
+
+
+def default_chunk(device) -> int:
+    """The chunk per device when ``--chunk`` is not given: :data:`CPU_CHUNK` on a CPU device,
+    :data:`GPU_CHUNK` on an accelerator (the memory guard still checks it against the device)."""
+    return CPU_CHUNK if device.platform == "cpu" else GPU_CHUNK
+
+
 def normalise_chunk(chunk: int) -> int:
     """A chunk rounded up to a multiple of LANE (documented automatic fix)."""
     if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk <= 0:

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from phajax.case import case_file, load
+from phajax.case import case_file, load, read_case, to_toml
 from phajax.cli import main
 from phajax.errors import CaseError
 from phajax.rig import RigCase, simulate_rig
@@ -100,6 +100,8 @@ def test_cli_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
         (["--data", str(ms), "--fit", "m"], "rig.Ts"),
         (["--data", str(bigu), "--fit", "m"], "drive's range"),
         (["--fit", "m"], "--data"),
+        (["--data", str(good), "--fit", "m", "--set", "plant.m=-1"], "plant.m"),
+        (["--data", str(good), "--fit", "m", "--set", "rig.nope=1"], "nope"),
     ]
     for i, (argv, words) in enumerate(cases):
         out = tmp_path / f"out{i}"
@@ -108,6 +110,30 @@ def test_cli_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
         assert rc == 2, (argv, err)
         assert len(err.splitlines()) == 1 and words in err, (argv, err)
         assert not out.exists()
+
+
+def test_set_and_gains_are_fitted_and_written_into_calibrated_toml(tmp_path):
+    """``calibrate --set/--gains`` fits the case as the command line changed it, and calibrated.toml
+    is that case: it carries the changes beside the fitted value, and loads to the same numbers."""
+    run = _make_run(_case(tmp_path / "truth.toml"), tmp_path / "run.csv")
+    start = _case(tmp_path / "start.toml")
+    gains = tmp_path / "g.toml"  # the case's own gains, through a gains file
+    gains.write_text(to_toml({"controller": read_case(start)["controller"]}))
+    out = tmp_path / "cal"
+    argv = ["calibrate", start, "--data", run, "--fit", "friction.4", "--out", str(out), "--open-loop", "--quiet",
+            "--set", "rig.motor_tau=1.5e-3", "--set", "plant.friction=[500.0, 150.0, 30.0, 3000.0, 100.0, 3000.0]",
+            "--gains", str(gains), "--max-evals", "8"]
+    assert main(argv) == 0
+    text = (out / "calibrated.toml").read_text()
+    assert "motor_tau = 0.0015" in text and "command line" in text and "[controller]" in text
+    fitted = load(out / "calibrated.toml")
+    rc = RigCase(fitted.case, fitted.rig.params)
+    fj = json.loads((out / "fit.json").read_text())
+    assert float(fitted.rig.params.actuator.motor_tau) == 1.5e-3
+    fr = [float(x) for x in rc.core.plant.friction]
+    assert fr[:3] == [500.0, 150.0, 30.0] and fr[4:] == [100.0, 3000.0]  # --set's, kept
+    assert fr[3] == pytest.approx(fj["values"]["friction.4"], rel=1e-12)  # the fitted one over it
+    assert fj["values"]["friction.4"] != 3000.0
 
 
 # --- the least-squares machinery ----------------------------------------------------------------------

@@ -41,17 +41,16 @@ def test_every_command_has_a_description_and_every_option_help():
 
 def test_help_shows_defaults_but_not_none():
     h = _subparsers(build_parser())["montecarlo"].format_help()
-    assert "(default: 256)" in h and "(default: 0.001)" in h and "(default: 64)" in h
+    assert "(default: 256 on CPU devices" in h and "(default: 0.001)" in h and "(default: 64)" in h
     assert "(default: out/montecarlo)" in h
     assert "default: None" not in h and "default: False" not in h
 
 
 def test_every_case_command_has_set_quiet_and_out_convention():
     subs = _subparsers(build_parser())
-    for name in ("simulate", "montecarlo", "tune", "conditions"):
+    for name in ("simulate", "montecarlo", "tune", "conditions", "calibrate"):
         opts = {o for a in subs[name]._actions for o in a.option_strings}
         assert {"--set", "--quiet", "--gains"} <= opts, name
-    assert "--quiet" in {o for a in subs["calibrate"]._actions for o in a.option_strings}
     for name in ("simulate", "montecarlo", "tune", "reproduce"):
         out = next(a for a in subs[name]._actions if "--out" in a.option_strings)
         assert not out.required, name  # one convention: optional, default out/<command>

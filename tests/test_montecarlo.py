@@ -5,6 +5,7 @@ import os
 import socket
 import subprocess
 import sys
+import types
 from pathlib import Path
 
 import jax
@@ -261,10 +262,36 @@ def test_two_devices_give_identical_results(tmp_path):
                      {"XLA_FLAGS": f"--xla_force_host_platform_device_count={ndev}"})
         assert r.returncode == 0, r.stderr
         outs[ndev] = out
+    # one of the two devices only (one process per GPU runs so: --local-device-ids I)
+    out = outs["2:1"] = tmp_path / "d2-1"
+    r = _run_cli(["montecarlo", str(case), "--samples", "40", "--out", str(out), "--chunk", "8", "--envelope", "0",
+                  "--local-device-ids", "1"], {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+    assert r.returncode == 0, r.stderr
     assert json.loads((outs[2] / "summary.json").read_text())["devices_per_process"] == 2
-    a, b = np.load(outs[1] / "samples.npz"), np.load(outs[2] / "samples.npz")
-    for k in a.files:
-        assert np.array_equal(a[k], b[k]), k
+    assert json.loads((outs["2:1"] / "summary.json").read_text())["devices_per_process"] == 1
+    a = np.load(outs[1] / "samples.npz")
+    for other in (2, "2:1"):
+        b = np.load(outs[other] / "samples.npz")
+        for k in a.files:
+            assert np.array_equal(a[k], b[k]), (other, k)
+
+
+def test_device_options_bad_input(tmp_path, capsys):
+    """--local-device-ids names devices this process has; --distributed-auto excludes explicit peers;
+    each refusal is one line, exit 2, nothing written."""
+    case = _case_file(tmp_path)
+    for argv, words in ((["--local-device-ids", "7"], "no local device 7"),
+                        (["--local-device-ids", "0,0"], "distinct"),
+                        (["--local-device-ids", "a"], "device numbers"),
+                        (["--distributed-auto", "--num-processes", "2"], "--distributed-auto")):
+        out = tmp_path / "o"
+        assert main(["montecarlo", str(case), "--samples", "8", "--out", str(out), *argv]) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and words in err, (argv, err)
+        assert not out.exists()
+    # without --chunk: the CPU's chunk on CPU devices, a GPU-sized one on an accelerator
+    assert mc.default_chunk(jax.local_devices()[0]) == mc.CPU_CHUNK == 256
+    assert mc.default_chunk(types.SimpleNamespace(platform="gpu")) == mc.GPU_CHUNK
 
 
 @pytest.mark.slow  # kept out of CI for the suite's time (docs: run with --runslow)

@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from phajax.case import LoadedCase, load
+from phajax.case import LoadedCase, load, parse, toml_value
 from phajax.errors import CaseError
 from phajax.rig import RigCase, hydraulics, simulate_rig
 from phajax.runs import check_against, read_run
@@ -297,9 +297,11 @@ class Problem:
         return out
 
 
-def problem(case: str, data: list, fit: str, *, open_loop: bool = False) -> Problem:
-    """Read and check everything (case, keys, runs) before any simulation: bad input raises CaseError."""
-    loaded = load(case)
+def problem(case: str, data: list, fit: str, *, open_loop: bool = False, raw: dict | None = None) -> Problem:
+    """Read and check everything (case, keys, runs) before any simulation: bad input raises CaseError.
+    ``raw``: the case's tables as the command line changed them (``--gains``, ``--set``), in place of
+    the file ``case``."""
+    loaded = load(case) if raw is None else parse(raw)
     if loaded.rig is None:
         raise CaseError(f"case {case!r}: calibrate needs a [rig] case (measured runs are sampled at rig.Ts)")
     keys = keys_of(fit, loaded)
@@ -335,20 +337,16 @@ def calibrate(prob: Problem, *, jacobian: str = "auto", max_evals: int = 30, sec
 # --- outputs --------------------------------------------------------------------------------------------
 
 
-def _toml_value(v) -> str:
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    return repr(float(v))
-
-
 def calibrated_toml(prob: Problem, values: dict, case_path: str, out_dir: Path, stderr: dict, *,
-                    reliable: bool = True) -> str:
-    """A case file that includes the calibrated case and sets the fitted values (include-able itself)."""
+                    reliable: bool = True, changed: dict | None = None) -> str:
+    """A case file that includes the calibrated case and sets the fitted values (include-able itself).
+    ``changed``: the tables the command line changed (``--gains``, ``--set``), written too, so that
+    the file is the case that was fitted; a fitted key overrides them."""
     rc = RigCase(prob.loaded.case, prob.loaded.rig.params)
-    tables: dict = {}
+    tables: dict = {t: dict(kv) for t, kv in (changed or {}).items() if isinstance(kv, dict)}
+    comments = {(t, k): "set on the command line (--gains/--set)" for t, kv in tables.items() for k in kv}
     fr = [float(x) for x in rc.core.plant.friction]
     offs = [float(rc.rig.sensors.pressure_offset1), float(rc.rig.sensors.pressure_offset2)]
-    comments = {}
     for k in prob.keys:
         v = values[k.name]
         se = stderr.get(k.name)
@@ -361,7 +359,8 @@ def calibrated_toml(prob: Problem, values: dict, case_path: str, out_dir: Path, 
         elif k.kind == "friction":
             fr[FRICTION_FIELDS.index(k.field)] = v
             tables.setdefault("plant", {})["friction"] = fr
-            comments.setdefault(("plant", "friction"), "")
+            if not comments.get(("plant", "friction"), "").startswith(" γ"):
+                comments[("plant", "friction")] = ""
             comments[("plant", "friction")] += f" γ{k.field[1]} {note};"
         elif k.kind == "mismatch":
             tables.setdefault("model_mismatch", {})[k.field] = v
@@ -373,8 +372,9 @@ def calibrated_toml(prob: Problem, values: dict, case_path: str, out_dir: Path, 
             if k.field.startswith("pressure_offset"):
                 offs[int(k.field[-1]) - 1] = v
                 tables.setdefault("rig", {})["pressure_offset"] = offs
-                comments.setdefault(("rig", "pressure_offset"), "")
-                comments[("rig", "pressure_offset")] += f" {k.field[-1]}: {note};"
+                if not comments.get(("rig", "pressure_offset"), "").startswith(" offset"):
+                    comments[("rig", "pressure_offset")] = ""
+                comments[("rig", "pressure_offset")] += f" offset {k.field[-1]}: {note};"
             else:
                 name = next(r for r, spec in RIG_KEYS.items() if spec[1] == k.field)
                 tables.setdefault("rig", {})[name] = v
@@ -390,7 +390,7 @@ def calibrated_toml(prob: Problem, values: dict, case_path: str, out_dir: Path, 
     for t, kv in tables.items():
         lines.append(f"[{t}]")
         for k, v in kv.items():
-            lines.append(f"{k} = {_toml_value(v)}   # {comments[(t, k)].strip().rstrip(';')}")
+            lines.append(f"{k} = {toml_value(v)}   # {comments[(t, k)].strip().rstrip(';')}")
         lines.append("")
     return "\n".join(lines)
 
@@ -463,8 +463,9 @@ def plots(prob: Problem, sims: list, out: Path) -> list:
     return paths
 
 
-def run_cli(args) -> int:
-    """The body of ``phajax calibrate`` (phajax/cli.py registers the subcommand)."""
+def run_cli(args, raw: dict | None = None, changed: dict | None = None) -> int:
+    """The body of ``phajax calibrate`` (phajax/cli.py registers the subcommand). ``raw``: the case as
+    the command line changed it; ``changed``: just those changes (written into calibrated.toml)."""
     import json
     import time
 
@@ -474,7 +475,7 @@ def run_cli(args) -> int:
         raise CaseError(f"--max-evals = {args.max_evals!r}: must be a whole number > 0")
     if not (0 < args.secant_step < 1):
         raise CaseError(f"--secant-step = {args.secant_step!r}: must be in (0, 1) (a step in ln value)")
-    prob = problem(args.case, args.data or [], args.fit, open_loop=args.open_loop)
+    prob = problem(args.case, args.data or [], args.fit, open_loop=args.open_loop, raw=raw)
     t0 = time.perf_counter()
     f, sims = calibrate(prob, jacobian=args.jacobian, max_evals=args.max_evals or 30, secant_step=args.secant_step)
     wall = time.perf_counter() - t0
@@ -482,7 +483,8 @@ def run_cli(args) -> int:
     fj = fit_json(prob, f, sims)
     write_json(out / "fit.json", fj)
     write_text(out / "calibrated.toml", calibrated_toml(prob, f.values, args.case, out, f.stderr,
-                                                        reliable=f.identifiability["tangent_check"]["smooth"]))
+                                                        reliable=f.identifiability["tangent_check"]["smooth"],
+                                                        changed=changed))
     plots(prob, sims, out)
     if getattr(args, "quiet", False):
         return 0
