@@ -28,8 +28,8 @@ def test_jax_floor_has_the_apis_used_and_is_what_runs():
 
     dep = next(d for d in PROJECT["project"]["dependencies"] if d.startswith("jax"))
     floor = _floor(dep)
-    assert floor >= (0, 10)
-    assert tuple(int(x) for x in jax.__version__.split(".")[:2]) >= floor[:2]
+    assert floor >= (0, 10, 2)
+    assert tuple(int(x) for x in jax.__version__.split(".")[:3]) >= floor
 
 
 def test_no_generic_experiments_package_is_installed():
