@@ -91,6 +91,7 @@ def test_frozen_jacobian_matches_central_differences():
         np.testing.assert_allclose(J[:, j], fd, rtol=1e-4, atol=1e-8 * np.abs(J[:, j]).max())
 
 
+@pytest.mark.slow  # a study's or benchmark's smoke run (10-28 s): out of CI for the suite's time
 def test_short_mode_writes_results_and_roc(tmp_path):
     res = ci.main(["--short", "--out", str(tmp_path)])
     assert (tmp_path / "roc.png").stat().st_size > 1000

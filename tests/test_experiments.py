@@ -70,6 +70,7 @@ def test_reproduce_paper_sim_cli_short(tmp_path):
         assert f"| {name} | {r['max_mm']:.4f} |" in md
 
 
+@pytest.mark.slow  # a study's or benchmark's smoke run (10-28 s): out of CI for the suite's time
 def test_convergence_study_short(tmp_path):
     from experiments import convergence_study
 
@@ -136,6 +137,7 @@ def test_tuning_tail_probes_breach_runs_and_tail_step(tmp_path):
     assert jnp.isfinite(out["fwd_grad_norm"])
 
 
+@pytest.mark.slow  # a study's or benchmark's smoke run (10-28 s): out of CI for the suite's time
 def test_scenario_heldout_short_compares_the_paper_and_a_gains_file_at_two_steps(tmp_path):
     from experiments import scenario_heldout
 
@@ -149,6 +151,7 @@ def test_scenario_heldout_short_compares_the_paper_and_a_gains_file_at_two_steps
     assert json.loads((tmp_path / "h.json").read_text()) == json.loads(json.dumps(out))
 
 
+@pytest.mark.slow  # a study's or benchmark's smoke run (10-28 s): out of CI for the suite's time
 def test_step_chaos_short_a_short_run_is_not_chaotic_and_converges_in_the_step(tmp_path):
     """The short run is the control: on 0.2 s, no chaos has developed, so the nudge moves ISE by about
     ε and the step by RK4's error. (On 20 s the same script measures the chaos of docs/scenario_tuning.md.)"""
@@ -165,6 +168,7 @@ def test_step_chaos_short_a_short_run_is_not_chaotic_and_converges_in_the_step(t
     assert json.loads((tmp_path / "c.json").read_text()) == json.loads(json.dumps(out))
 
 
+@pytest.mark.slow  # a study's or benchmark's smoke run (10-28 s): out of CI for the suite's time
 def test_scenario_vs_cma_short_compares_on_the_tuners_own_problem(tmp_path):
     from experiments import scenario_vs_cma
 
@@ -182,6 +186,7 @@ def test_scenario_vs_cma_short_compares_on_the_tuners_own_problem(tmp_path):
     assert (tmp_path / "cma" / "vs_sims.png").exists() and (tmp_path / "cma" / "vs_wall.png").exists()
 
 
+@pytest.mark.slow  # a study's or benchmark's smoke run (10-28 s): out of CI for the suite's time
 def test_rig_grad_cost_short_times_both_gradients_and_they_agree(tmp_path):
     from experiments import rig_grad_cost
 

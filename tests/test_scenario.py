@@ -233,6 +233,7 @@ def test_the_short_experiment_writes_results(tmp_path):
     assert run["heldout"]["paper"] == res["runs"]["paper"]["heldout"]["paper_start"]
 
 
+@pytest.mark.slow  # a study's or benchmark's smoke run (10-28 s): out of CI for the suite's time
 def test_the_jacobian_benchmark_runs_short_and_reports_its_ratios():
     from benchmarks import bench_scenario
 

@@ -73,6 +73,7 @@ def test_cmaes_runs_whole_generations_within_the_budget(tiny):
     assert r4["best_cost"] < r4["history"][0]["cost"]
 
 
+@pytest.mark.slow  # a study's or benchmark's smoke run (10-28 s): out of CI for the suite's time
 def test_gradient_tuner_history_counts_gradients_candidates_and_validation(tiny, tmp_path):
     lc, p, pr, th, cfg = tiny
     s = Settings(steps=3, samples=2, val_samples=2, val_every=1, lr=0.1)
