@@ -498,17 +498,19 @@ def _tune_scenario(args, loaded, raw, plan, out: Path) -> int:
 
     meta = {"case": hashlib.sha256(json.dumps(loaded.raw, sort_keys=True, default=repr).encode()).hexdigest(),
             "settings": repr(s), "theta0": theta0.tolist()}
+    target = loaded.rig if loaded.rig is not None else loaded.config  # the virtual rig, or the simulation
     bar = _bar(args, s.rounds + 2, f"tune {loaded.controller}", "rounds")
-    res = scenario.tune(loaded.case, plan.param, loaded.config, spec, theta0, settings=s,
+    res = scenario.tune(loaded.case, plan.param, target, spec, theta0, settings=s,
                         checkpoint=out / "checkpoint.json", resume=args.resume, meta=meta,
                         progress=lambda k, n, txt: bar.update(k, txt), log=None)
     bar.close()
-    ev = scenario.evaluator(loaded.case, plan.param, loaded.config, s)
+    ev = scenario.evaluator(loaded.case, plan.param, target, s)
     g0 = plan.param.to_gains(res.theta0, ev.kb, ev.e1_0)
     g1 = plan.param.to_gains(res.theta, ev.kb, ev.e1_0)
     write_text(out / "gains.toml", case_mod.gains_toml(loaded.controller, g1))
     st = res.state
-    write_json(out / "history.json", {"controller": loaded.controller, "method": "scenario", "dt": loaded.config.dt,
+    write_json(out / "history.json", {"controller": loaded.controller, "method": "scenario",
+                                       "dt": scenario.step_of(target), "rig": loaded.rig is not None,
                                        "settings": {k: getattr(s, k) for k in sorted(s.keys())},
                                        "rounds": st.rounds, "solves": st.log, "work": st.counter.as_dict(),
                                        "step_checks": res.step_checks, "eval_dt": res.eval_dt,
@@ -537,11 +539,14 @@ def _print_heldout(res, s, loaded, say=print):
               f"{chk['rel_change'][k]:.2%}, {'passed' if chk['passed'] else 'failed'} (limit {s.dt_tol:.0%} or the "
               f"chaos floor, the largest change from {chk['nudges']} nudges of 1e-9 to each plant's mass: "
               f"{chk['chaos_floor'][k]:.2%})")
+    from tuning.scenario import step_of
+
     chk = res.step_checks[-1]
-    if res.eval_dt != loaded.config.dt:
+    dt0 = step_of(loaded.rig if loaded.rig is not None else loaded.config)
+    if res.eval_dt != dt0:
         where = "where they have converged" if chk["passed"] else "the finest step checked, and they have NOT converged there"
         say(f"note: the numbers below are at dt = {res.eval_dt:g} s, {where}; at the case's "
-              f"dt = {loaded.config.dt:g} s they move by more than {s.dt_tol:.0%}")
+              f"dt = {dt0:g} s they move by more than {s.dt_tol:.0%}")
     h = res.heldout
     if not h:
         return

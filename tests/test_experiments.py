@@ -137,6 +137,29 @@ def test_tuning_tail_probes_breach_runs_and_tail_step(tmp_path):
     assert jnp.isfinite(out["fwd_grad_norm"])
 
 
+@pytest.mark.slow  # three short tunes (about 50 s): out of CI for the suite's time
+def test_controller_comparison_short_tunes_each_law_and_plots_a_readable_pareto(tmp_path):
+    """experiments/controller_comparison.py on a 0.2 s case: every law is tuned through ``phajax
+    tune``, the table has each law's paper and tuned rows, and the Pareto plot's text fits."""
+    import matplotlib.pyplot as plt
+
+    from experiments import controller_comparison as cc
+    from phajax import plotstyle as ps
+
+    res = cc.main(["--out", str(tmp_path), "--short"])
+    assert set(res["laws"]) == {"spc", "rnc", "bdc"}
+    for law, r in res["laws"].items():
+        assert r["tuned_gains"]["kind"] == law and r["sim_equivalents"] > 0
+        for which in ("start", "tuned"):
+            assert r["heldout"][which]["n"] == 8 and r["heldout"][which]["median_effort_V2s"] > 0
+        assert r["heldout"]["tuned"]["median_ise_mm2s"] < r["heldout"]["start"]["median_ise_mm2s"]
+    assert json.loads((tmp_path / "comparison.json").read_text())["heldout_plants"] == 8
+    assert (tmp_path / "comparison.md").read_text().count("| tuned |") == 3 and (tmp_path / "pareto.png").exists()
+    fig = cc.figure(res)
+    assert ps.text_outside(fig) == []
+    plt.close(fig)
+
+
 @pytest.mark.slow  # a study's or benchmark's smoke run (10-28 s): out of CI for the suite's time
 def test_scenario_heldout_short_compares_the_paper_and_a_gains_file_at_two_steps(tmp_path):
     from experiments import scenario_heldout

@@ -55,6 +55,26 @@ def test_jacobian_matches_central_differences(setup):
             np.testing.assert_allclose(an, fd, rtol=2e-3, atol=1e-6 * max(1.0, np.abs(fd).max()))
 
 
+def test_forward_difference_jacobian_is_one_batch_and_matches_the_exact_one(setup):
+    """``jacobian = "fd"``: θ and its d neighbours in one vmapped call; at a small step it agrees with
+    forward mode, at the default step (1e-3) to its first-order error."""
+    lc, spec, ev, theta0, plants = setup
+    v, j = ev.jacobian(theta0, plants)
+    for step, rtol in ((1e-6, 1e-3), (1e-3, 5e-2)):
+        vf, jf = ev.jacobian_fd(theta0, plants, step)
+        for name in ("logise", "h"):
+            # the value at θ: the same runs in another batch shape (the last bits may differ)
+            np.testing.assert_allclose(vf[name], ev.values(theta0, plants)[name], rtol=1e-12, atol=1e-12)
+            for k in (0, 1, 3, 5):  # as above: the sensitivities that are not tiny here
+                np.testing.assert_allclose(jf[name][..., k], j[name][..., k], rtol=rtol,
+                                           atol=1e-6 * max(1.0, np.abs(j[name][..., k]).max()))
+    prob = sc.SetProblem(ev, plants, sc.Settings(jacobian="fd"), sc.Counter(), n_obj=2)
+    prob.df(theta0)
+    assert prob.count.jac_plants == 0 and prob.count.value_plants == 2 * (theta0.size + 1)
+    with pytest.raises(CaseError, match="tuning.jacobian"):
+        sc.Settings(jacobian="adjoint")
+
+
 def _numeric_radius(case):
     """max |λ| of a central-difference Jacobian of the loop's RHS (numpy): independent of jacfwd and the LSE."""
     from jax.flatten_util import ravel_pytree

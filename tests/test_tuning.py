@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import phajax
-from phajax.case import CaseError, case_file, load, parse
+from phajax.case import CaseError, case_file, load, parse, read_case
 from phajax.cli import main
 from phajax.conditions import condition_38
 from tuning import config as tcfg
@@ -439,11 +439,31 @@ def test_bad_scenario_tuning_input_names_the_key(table, key):
     assert key in str(err.value)
 
 
-def test_the_scenario_method_is_refused_on_a_rig_case_with_a_pointer_to_adam():
-    with pytest.raises(CaseError, match="adam"):
-        tcfg.plan({"method": "scenario"}, "spc", rig=True)
-    assert tcfg.plan(None, "spc", rig=True).method == "adam"
+def test_the_scenario_method_runs_on_a_rig_case_cost_only(tmp_path):
+    """``method = "scenario"`` on a [rig] case: CMA-ES in both phases (the rig's tangents explode), no
+    stiffness constraint (its controller is sampled; a non-zero one is refused), each plant its own
+    noise key; the held-out table and the quarter-step check on the rig's plant sub-step."""
+    assert tcfg.plan(None, "spc", rig=True).method == "adam"  # the rig's default is unchanged
     assert tcfg.plan(None, "spc").method == "scenario"
+    plan = tcfg.plan({"method": "scenario"}, "spc", rig=True)
+    assert plan.settings.solver == "cma" and plan.settings.stiffness == 0.0
+    with pytest.raises(CaseError, match="tuning.stiffness"):
+        tcfg.plan({"method": "scenario", "stiffness": 2.0}, "spc", rig=True)
+    case = _rig_case(tmp_path, '[tuning]\nmethod = "scenario"\nsamples = 2\npool = 4\nheldout = 4\nrounds = 1\n'
+                               'maxiter = 2\ngenerations = 2\npopsize = 4\nchunk = 8\ncheck_plants = 2\nrefine = 0\n'
+                               'nudges = 0\n')
+    out = tmp_path / "t"
+    assert main(["tune", str(case), "--out", str(out), "--quiet"]) == 0
+    hist = json.loads((out / "history.json").read_text())
+    held = json.loads((out / "heldout.json").read_text())
+    assert hist["rig"] and hist["dt"] == 5e-5 and hist["step_checks"][0]["dt_fine"] == 1.25e-5
+    assert hist["work"]["jac_plants"] == 0 and all(s["phase"] != 2 or s.get("solver") == "cma" for s in hist["solves"])
+    assert held["tuned"]["n"] == 4 and held["start"]["n"] == 4
+    # the plants' noise keys differ, so the held-out plants are not one noise realisation four times
+    from tuning import scenario as sc
+
+    keys = sc.plant_values(None, sc.HELDOUT_OFFSET, np.arange(4), parse(read_case(case)).rig)["_key"]
+    assert len({tuple(k) for k in keys}) == 4
 
 
 def test_a_nan_promote_above_is_refused():

@@ -76,10 +76,13 @@ def plan(raw: dict | None, controller: str, *, steps=None, samples=None, rig: bo
     if method == "adam":
         param, obj, settings = parse(raw, controller, steps=steps, samples=samples, rig=rig)
         return Plan(method, param, settings, obj)
-    if rig:
-        raise CaseError('tuning.method = "scenario": the scenario tuner runs simulation cases only, not [rig] '
-                        'cases yet; use method = "adam"')
     param = _bounds(raw.pop("bounds", {}), controller)
+    if rig:  # the rig's tangents explode (docs/rig.md) and its controller is sampled: cost-only, no stiffness
+        raw.setdefault("solver", "cma")
+        raw.setdefault("stiffness", 0.0)
+        if raw["stiffness"] != 0:
+            raise CaseError(f"tuning.stiffness = {raw['stiffness']!r}: on a [rig] case it must be 0 (the rig's "
+                            "controller is sampled at rig.Ts; the continuous loop's fastest mode does not bound it)")
     known_keys("tuning", raw, scenario.Settings.keys() | {"bounds", "method"})
     if steps is not None:
         raw["rounds"] = steps

@@ -57,8 +57,9 @@ import scipy.optimize as so
 from jax.flatten_util import ravel_pytree
 
 from phajax import uncertainty as unc
-from phajax.batches import metrics_fn
+from phajax.batches import metrics_fn, noise_keys
 from phajax.errors import CaseError
+from phajax.rig.case import RigSetup
 from phajax.simulate import SimConfig, init, prepare, rhs
 from phajax.stability import RK4_REAL_BOUND
 from phajax.stats import clopper_pearson, compression_bound
@@ -68,6 +69,7 @@ from .parameterisation import Parameterisation
 MEASURES = ("mean", "logmean", "cvar")
 CONSTRAINTS = ("soft", "exact")
 SOLVERS = ("slsqp", "cma")
+JACOBIANS = ("exact", "fd")
 NONFINITE_H = 10.0  # a non-finite run's constraint value: flat, and worse than any finite breach (log ratio
 # 10 ≈ 2e4×; breached runs measured up to ~5), so no solver prefers a diverged run to a breached one
 NONFINITE_LOGISE = 20.0  # a non-finite run's log(ISE in mm²·s)
@@ -117,6 +119,8 @@ class Settings:
     sigma_min: float = 0.05  # ... and at least (σ0 = the start's largest h, clipped to these)
     solver: str = "slsqp"  # phase II: "slsqp" (exact Jacobians) or "cma" (CMA-ES, cost-only populations)
     sigma_phase2: float = 0.3  # phase II with solver = "cma": the initial step in θ
+    jacobian: str = "exact"  # phase II's derivatives: "exact" (forward mode) or "fd" (forward differences, one batch)
+    fd_step: float = 1e-3  # the forward differences' step in θ (log gain)
     generations: int = 40  # phase I: at most this many CMA-ES generations per round
     ftol: float = 1e-4
     chunk: int = 250  # plants per vmapped call on the pool and held-out sets
@@ -132,13 +136,15 @@ class Settings:
             raise CaseError(f"tuning.measure = {self.measure!r}: must be one of {', '.join(MEASURES)}")
         if self.solver not in SOLVERS:
             raise CaseError(f"tuning.solver = {self.solver!r}: must be one of {', '.join(SOLVERS)}")
+        if self.jacobian not in JACOBIANS:
+            raise CaseError(f"tuning.jacobian = {self.jacobian!r}: must be one of {', '.join(JACOBIANS)}")
         if self.constraint not in CONSTRAINTS:
             raise CaseError(f"tuning.constraint = {self.constraint!r}: must be one of {', '.join(CONSTRAINTS)}")
         _finite("margin", self.margin, 0.0, 1.0, high_open=True)
         _finite("alpha", self.alpha, 0.0, 1.0, low_open=True, high_open=True)
         _finite("stiffness", self.stiffness, 0.0, RK4_REAL_BOUND)
         _finite("u_max", self.u_max, 0.0)
-        for k in ("box", "step_box", "dt_tol", "sigma", "sigma_min", "sigma_phase2"):
+        for k in ("box", "step_box", "dt_tol", "sigma", "sigma_min", "sigma_phase2", "fd_step"):
             _finite(k, getattr(self, k), 0.0, low_open=True)
         _finite("slack", self.slack, 0.0, 1.0)
         _finite("ftol", self.ftol, 0.0, low_open=True)
@@ -152,16 +158,37 @@ class Settings:
         return {f.name for f in dataclasses.fields(cls)}
 
 
+# --- what runs: a simulation step (SimConfig) or the virtual rig (RigSetup) ---------------------------------
+
+
+def step_of(config) -> float:
+    """The integration step of a run: a simulation's dt, or the rig's plant sub-step rig.dt."""
+    return config.config.dt if isinstance(config, RigSetup) else config.dt
+
+
+def at_step(config, dt: float):
+    """The same run at integration step ``dt`` (the rig's controller keeps its sampling rig.Ts)."""
+    if isinstance(config, RigSetup):
+        return dataclasses.replace(config, config=dataclasses.replace(config.config, dt=dt))
+    return dataclasses.replace(config, dt=dt)
+
+
 # --- plants ------------------------------------------------------------------------------------------
 
 
-def plant_values(spec: unc.Spec | None, seed_offset: int, idx) -> dict:
+def plant_values(spec: unc.Spec | None, seed_offset: int, idx, rig: RigSetup | None = None) -> dict:
     """Uncertainty values {key: array} for sample indices ``idx`` of seed + ``seed_offset`` (random
-    design); without an uncertainty, the nominal plant repeated (a ``_nominal`` marker column)."""
+    design); without an uncertainty, the nominal plant repeated (a ``_nominal`` marker column). On the
+    rig each plant also gets its sensor-noise key (a ``_key`` column: noise_keys(rig.seed, idx, offset)),
+    fixed for the run (common random numbers)."""
     idx = np.asarray(idx, dtype=int)
     if spec is None or not spec.dists:
-        return {"_nominal": np.zeros(idx.size)}
-    return unc.draw(unc.Spec(spec.dists, spec.seed + seed_offset, "random"), idx, max(1, len(idx)))
+        out = {"_nominal": np.zeros(idx.size)}
+    else:
+        out = unc.draw(unc.Spec(spec.dists, spec.seed + seed_offset, "random"), idx, max(1, len(idx)))
+    if rig is not None:
+        out["_key"] = np.asarray(noise_keys(rig.seed, idx, seed_offset)) if idx.size else np.zeros((0, 2), np.uint32)
+    return out
 
 
 def _take(values: dict, rows) -> dict:
@@ -197,18 +224,26 @@ class Evaluator:
     Batches are padded to a multiple of ``pad`` so that a growing set compiles rarely.
     """
 
-    def __init__(self, case, param: Parameterisation, config: SimConfig, settings: Settings, pad: int = 8):
+    def __init__(self, case, param: Parameterisation, config, settings: Settings, pad: int = 8):
+        """``config``: a :class:`~phajax.simulate.SimConfig` (the simulation at its step) or a
+        :class:`~phajax.rig.case.RigSetup` (the virtual rig: each plant needs its ``_key``)."""
         self.case, self.param, self.config, self.s, self.pad = case, param, config, settings, pad
+        self.rig = isinstance(config, RigSetup)
         self.kb = case.kb
         self.e1_0 = case.x0.x1 - case.reference(jnp.asarray(0.0)).yd
-        sim = metrics_fn(config)
+        sim = metrics_fn(SimConfig(), config) if self.rig else metrics_fn(config)
         lim = 1.0 - settings.margin
-        kappa, dt, observer = settings.stiffness, config.dt, config.observer
+        kappa, dt = settings.stiffness, step_of(config)
+        observer = config.config.observer if self.rig else config.observer
+        if self.rig and kappa > 0:
+            raise CaseError(f"tuning.stiffness = {kappa!r}: the rig's controller is sampled at rig.Ts, so the "
+                            "continuous loop's fastest mode does not bound its step; use 0 on a [rig] case "
+                            "(its default there)")
 
-        def one(theta, plant_case):
+        def one(theta, plant_case, key):
             gains = param.to_gains(theta, self.kb, self.e1_0)
             c = dataclasses.replace(plant_case, gains=gains)
-            m = sim(c, None)
+            m = sim(c, key)
             if settings.constraint == "soft":
                 ge, gs = m.soft_e1_ratio, m.soft_s_ratio
             else:
@@ -226,7 +261,7 @@ class Evaluator:
             out = {"logise": logise, "h": h}
             aux = {**out, "ise": jnp.where(ok, m.ise, jnp.inf), "peak_e1": m.peak_abs_e1,
                    "s_ratio": m.max_s_over_rho if m.has_barrier else jnp.zeros(()), "lam_dt": lam * dt,
-                   "max_abs_u": m.max_abs_u,
+                   "max_abs_u": m.max_abs_u, "effort": m.effort,
                    "violated": m.violated | ~ok, "breached": (m.barrier_breached if m.has_barrier else m.violated) | ~ok,
                    "finite": ok}
             return out, aux
@@ -250,38 +285,55 @@ class Evaluator:
     def _fn(self, kind, in_axes):
         key = (kind, jax.tree.structure(in_axes), tuple(jax.tree.leaves(in_axes)))
         if key not in self._fns:
-            f = (lambda th, c: self._one(th, c)[1]) if kind != "jac" else jax.jacfwd(self._one, has_aux=True)
-            f = jax.vmap(f, in_axes=(None, in_axes))
+            f = (lambda th, c, k: self._one(th, c, k)[1]) if kind != "jac" else jax.jacfwd(self._one, has_aux=True)
+            f = jax.vmap(f, in_axes=(None, in_axes, 0))
             if kind == "many":  # a population of θ on the same plants: one call of P·n runs
-                f = jax.vmap(f, in_axes=(0, None))
+                f = jax.vmap(f, in_axes=(0, None, None))
             self._fns[key] = jax.jit(f)
         return self._fns[key]
 
     def _batch(self, values: dict):
-        vals = {k: v for k, v in values.items() if k != "_nominal"}
+        """(batched case, its in_axes, the plants' noise keys: zeros for a simulation, which has none)."""
+        vals = {k: v for k, v in values.items() if k not in ("_nominal", "_key")}
         if not vals:  # no uncertainty: the nominal plant, as a batch along the mass
             vals = {"m": np.full(_n(values), float(self.case.plant.m))}
+        if self.rig and "_key" not in values:
+            raise ValueError("Evaluator on the rig: the plants need their noise keys (plant_values(..., rig=...))")
+        keys = jnp.asarray(values["_key"], jnp.uint32) if self.rig else jnp.zeros((_n(values), 2), jnp.uint32)
         b = unc.apply(self.case, vals)
-        return b.case, b.in_axes
+        return b.case, b.in_axes, keys
 
     def values(self, theta, values: dict, size: int | None = None) -> dict:
         vals, n = self._padded(values, size)
-        c, ax = self._batch(vals)
-        out = self._fn("val", ax)(jnp.asarray(theta), c)
+        c, ax, keys = self._batch(vals)
+        out = self._fn("val", ax)(jnp.asarray(theta), c, keys)
         return {k: np.asarray(v)[:n] for k, v in out.items()}
 
     def values_many(self, thetas, values: dict) -> dict:
         """Cost-only values of P gain vectors (P, d) on the same plants, in one vmapped call: (P, n, …)."""
         vals, n = self._padded(values)
-        c, ax = self._batch(vals)
-        out = self._fn("many", ax)(jnp.asarray(thetas, dtype=float), c)
+        c, ax, keys = self._batch(vals)
+        out = self._fn("many", ax)(jnp.asarray(thetas, dtype=float), c, keys)
         return {k: np.asarray(v)[:, :n] for k, v in out.items()}
 
     def jacobian(self, theta, values: dict):
         vals, n = self._padded(values)
-        c, ax = self._batch(vals)
-        jac, aux = self._fn("jac", ax)(jnp.asarray(theta), c)
+        c, ax, keys = self._batch(vals)
+        jac, aux = self._fn("jac", ax)(jnp.asarray(theta), c, keys)
         return {k: np.asarray(v)[:n] for k, v in aux.items()}, {k: np.asarray(v)[:n] for k, v in jac.items()}
+
+    def jacobian_fd(self, theta, values: dict, step: float):
+        """As :meth:`jacobian`, by forward differences of step ``step`` in each θ direction: θ and its
+        d neighbours in one vmapped call of (d + 1)·n runs. A plant that runs non-finite at θ or at a
+        neighbour gets a zero difference (as the exact tangent of the flat value it then has)."""
+        theta = np.asarray(theta, dtype=float)
+        out = self.values_many(np.vstack([theta, theta + step * np.eye(theta.size)]), values)
+        ok = out["finite"].all(axis=0)  # (n,)
+        jac = {}
+        for k in ("logise", "h"):
+            d = np.moveaxis((out[k][1:] - out[k][:1]) / step, 0, -1)  # (n, d) or (n, c, d)
+            jac[k] = np.where(ok.reshape((-1,) + (1,) * (d.ndim - 1)), d, 0.0)
+        return {k: v[0] for k, v in out.items()}, jac
 
     def pool(self, theta, values: dict, chunk: int, progress=None) -> dict:
         """Cost-only values on a large set, one vmapped call per chunk of ``chunk`` plants."""
@@ -297,10 +349,11 @@ class Evaluator:
 _EVALUATORS: dict = {}
 
 
-def evaluator(case, param: Parameterisation, config: SimConfig, settings: Settings) -> Evaluator:
+def evaluator(case, param: Parameterisation, config, settings: Settings) -> Evaluator:
     """A shared :class:`Evaluator` per (case, parameterisation, step, settings that shape it): compiled once."""
     shape = (settings.margin, settings.constraint, settings.stiffness, settings.u_max)
-    key = (id(case), param.controller, repr(sorted(param.bounds.items())), config, shape)
+    run = (id(config.params), config.config, config.seed) if isinstance(config, RigSetup) else config
+    key = (id(case), param.controller, repr(sorted(param.bounds.items())), run, shape)
     if key not in _EVALUATORS:
         _EVALUATORS[key] = Evaluator(case, param, config, settings)
     return _EVALUATORS[key]
@@ -417,6 +470,11 @@ class SetProblem:
 
     def jac(self, theta):
         k = np.asarray(theta, dtype=float).tobytes()
+        if k not in self._j and self.s.jacobian == "fd":
+            v, j = self.ev.jacobian_fd(theta, self.plants, self.s.fd_step)
+            self._j[k] = (v, j)
+            self.count.value_plants += self.n * (len(theta) + 1)
+            self.count.value_calls += 1
         if k not in self._j:
             v, j = self.ev.jacobian(theta, self.plants)
             # a non-finite tangent (a run that explodes along θ) carries no direction: 0, and counted
@@ -640,18 +698,20 @@ def worst_plants(ev: Evaluator, theta, starts: dict, spec: unc.Spec, steps: int,
     keys = sorted(k for k in bx if k in starts)
     lo = np.array([bx[k][0] for k in keys])
     hi = np.array([bx[k][1] for k in keys])
-    fixed = {k: v for k, v in starts.items() if k not in keys}
+    fixed = {k: v for k, v in starts.items() if k not in keys and k != "_key"}
+    noise = jnp.asarray(starts["_key"], jnp.uint32) if "_key" in starts else jnp.zeros((_n(starts), 2), jnp.uint32)
     if "_fn_ascent" not in ev._fns:
-        def hsmooth(th, u, rest):
+        def hsmooth(th, u, rest, key):
             vals = {**rest, **{k: lo[i] + u[i] * (hi[i] - lo[i]) for i, k in enumerate(keys)}}
             c = unc.apply(ev.case, {k: jnp.asarray(v) for k, v in vals.items()}).case
-            h = ev._one(th, c)[0]["h"]
+            h = ev._one(th, c, key)[0]["h"]
             v = jax.scipy.special.logsumexp(LSE_BETA * h) / LSE_BETA
             return v, v
 
         # forward mode: one tangent per uncertain key (≈ 10), no stored trajectory
         jf = jax.jacfwd(hsmooth, argnums=1, has_aux=True)
-        ev._fns["_fn_ascent"] = jax.jit(jax.vmap(lambda th, u, rest: jf(th, u, rest)[::-1], in_axes=(None, 0, 0)))
+        ev._fns["_fn_ascent"] = jax.jit(jax.vmap(lambda th, u, rest, key: jf(th, u, rest, key)[::-1],
+                                                 in_axes=(None, 0, 0, 0)))
     fn = ev._fns["_fn_ascent"]
     n = _n(starts)
     u = np.stack([(np.asarray(starts[k], float) - lo[i]) / (hi[i] - lo[i]) for i, k in enumerate(keys)], axis=1)
@@ -659,7 +719,7 @@ def worst_plants(ev: Evaluator, theta, starts: dict, spec: unc.Spec, steps: int,
     rest = {k: np.asarray(v, float) for k, v in fixed.items()}
     best_u, best_h = u.copy(), np.full(n, -np.inf)
     for _ in range(steps + 1):
-        hv, g = fn(jnp.asarray(theta), jnp.asarray(u), {k: jnp.asarray(v) for k, v in rest.items()})
+        hv, g = fn(jnp.asarray(theta), jnp.asarray(u), {k: jnp.asarray(v) for k, v in rest.items()}, noise)
         counter.jac_plants += n
         counter.jac_calls += 1
         hv, g = np.asarray(hv), np.asarray(g)
@@ -668,6 +728,8 @@ def worst_plants(ev: Evaluator, theta, starts: dict, spec: unc.Spec, steps: int,
         norm = np.linalg.norm(g, axis=1, keepdims=True)
         u = np.clip(u + step * np.where(norm > 0, g / np.maximum(norm, 1e-300), 0.0), 0.0, 1.0)
     vals = {**{k: lo[i] + best_u[:, i] * (hi[i] - lo[i]) for i, k in enumerate(keys)}, **rest}
+    if "_key" in starts:
+        vals["_key"] = starts["_key"]
     return {k: vals[k] for k in starts}, best_h
 
 
@@ -698,6 +760,8 @@ def summary(v: dict) -> dict:
            "max_s_over_rho": float(np.max(np.asarray(v["s_ratio"])[fin])) if fin.any() else float("nan"),
            "max_lam_dt": float(np.max(np.asarray(v["lam_dt"])[fin])) if fin.any() else float("nan"),
            "max_abs_u_V": float(np.max(np.asarray(v["max_abs_u"])[fin])) if fin.any() else float("nan")}
+    if "effort" in v:  # Σu²·Ts over the window: what a law spends for its error (the Pareto plot's x)
+        out["median_effort_V2s"] = float(np.median(np.asarray(v["effort"])[fin])) if fin.any() else float("nan")
     for k in ("violated", "breached"):
         c = int(np.sum(v[k]))
         out[k] = c
@@ -719,8 +783,9 @@ def nudges(k: int) -> list:
     return [CHAOS_EPS * (j // 2 + 1) * (-1) ** j for j in range(k)]
 
 
-def step_check(case, param, config: SimConfig, settings: Settings, theta, plants: dict) -> dict:
-    """The reported metrics at ``config.dt`` and at a quarter of it on ``plants``, against the
+def step_check(case, param, config, settings: Settings, theta, plants: dict) -> dict:
+    """The reported metrics at the run's step (``config.dt``, or the rig's plant sub-step) and at a
+    quarter of it on ``plants``, against the
     **chaos floor**: the same metrics at ``config.dt`` on the same plants with every plant's mass
     scaled by 1 + ε, for ``nudges`` (19) invisible ε of about 1e-9. Passes if every metric moves with
     the step by at most max(``dt_tol``, the largest change among the nudges) and no breach, kb
@@ -735,7 +800,7 @@ def step_check(case, param, config: SimConfig, settings: Settings, theta, plants
     such a number converge to 1 %; what a user can check is that the step changes the reported
     statistics by no more than an invisible change of the plant does. A change above the floor is the
     integrator's, and fails."""
-    fine = dataclasses.replace(config, dt=config.dt / 4)
+    fine = at_step(config, step_of(config) / 4)
     s0 = dataclasses.replace(settings, stiffness=0.0)  # the stiffness is a constraint, not a metric
     coarse_ev = evaluator(case, param, config, s0)
     a = coarse_ev.pool(theta, plants, settings.chunk)
@@ -757,7 +822,7 @@ def step_check(case, param, config: SimConfig, settings: Settings, theta, plants
         per = np.abs(a["ise"] - b["ise"]) / np.abs(b["ise"])
     worst = max(rel.values())
     same = all(sa[k] == sb[k] for k in ("violated", "breached", "nonfinite"))
-    return {"dt": config.dt, "dt_fine": fine.dt, "n": _n(plants), "rel_change": rel, "worst": worst,
+    return {"dt": step_of(config), "dt_fine": step_of(fine), "n": _n(plants), "rel_change": rel, "worst": worst,
             "nudges": settings.nudges, "chaos_floor": floor, "allowed": allowed,
             "worst_over_allowed": max(rel[k] / allowed[k] for k in STEP_METRICS),
             "counts_coarse": {k: sa[k] for k in ("violated", "breached", "nonfinite")},
@@ -766,7 +831,7 @@ def step_check(case, param, config: SimConfig, settings: Settings, theta, plants
             "passed": bool(all(rel[k] <= allowed[k] for k in STEP_METRICS) and same)}
 
 
-def heldout(case, param, config: SimConfig, settings: Settings, thetas: dict, plants: dict, progress=None) -> dict:
+def heldout(case, param, config, settings: Settings, thetas: dict, plants: dict, progress=None) -> dict:
     """:func:`summary` of each named θ on an independent sample (cost only)."""
     ev = evaluator(case, param, config, settings)
     return {name: summary(ev.pool(th, plants, settings.chunk, progress)) for name, th in thetas.items()}
@@ -815,7 +880,7 @@ def gains_dict(param, theta, ev) -> dict:
     return {k: float(v) for k, v in zip(param.names, g)}
 
 
-def tune(case, param: Parameterisation, config: SimConfig, spec: unc.Spec | None, theta0, *,
+def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *,
          settings: Settings = Settings(), checkpoint: Path | None = None, resume: bool = False,
          meta: dict | None = None, progress=None, log=print) -> Result:
     """Scenario tuning from θ0: rounds of (restore finite → phase I → phase II → cut) on a growing
@@ -823,7 +888,9 @@ def tune(case, param: Parameterisation, config: SimConfig, spec: unc.Spec | None
 
     ``checkpoint``: a JSON file written after every round; with ``resume`` the run continues from it
     and ends with the same numbers as an uninterrupted run. ``progress(done, total, text)`` is called
-    after each round and check; ``log(text)`` gets one line per round (``None``: silent)."""
+    after each round and check; ``log(text)`` gets one line per round (``None``: silent).
+    ``config``: the simulation's :class:`~phajax.simulate.SimConfig`, or a
+    :class:`~phajax.rig.case.RigSetup` to tune on the virtual rig."""
     t_start = time.time()
     say = log or (lambda *_: None)
     meta = meta or {}
@@ -835,12 +902,15 @@ def tune(case, param: Parameterisation, config: SimConfig, spec: unc.Spec | None
         st = State(theta0=theta0.tolist(), theta=theta0.tolist(), anchors=[theta0.tolist()])
     lower, upper = theta0 - settings.box, theta0 + settings.box
     n_set = settings.samples if spec is not None and spec.dists else 1
-    base = plant_values(spec, SET_OFFSET, np.arange(n_set))
-    pool = plant_values(spec, POOL_OFFSET, np.arange(settings.pool)) if n_set > 1 else None
+    rig = config if isinstance(config, RigSetup) else None
+    base = plant_values(spec, SET_OFFSET, np.arange(n_set), rig)
+    pool = plant_values(spec, POOL_OFFSET, np.arange(settings.pool), rig) if n_set > 1 else None
     ev = evaluator(case, param, config, settings)
     counter = st.counter
     total = settings.rounds + 2
-    if not math.isfinite(counter.jac_ratio):
+    if not math.isfinite(counter.jac_ratio) and settings.jacobian == "fd":
+        counter.jac_ratio = float(theta0.size + 1)  # by construction: d + 1 cost runs per plant
+    if not math.isfinite(counter.jac_ratio) and settings.solver == "slsqp":  # no Jacobian is taken otherwise
         counter.jac_ratio = measure_jac_ratio(ev, np.asarray(st.theta), base)
         counter.value_plants += 3 * n_set  # the timing passes count too
         counter.jac_plants += 3 * n_set
@@ -905,23 +975,23 @@ def tune(case, param: Parameterisation, config: SimConfig, spec: unc.Spec | None
     checks, cfg = [], config
     for _ in range(1 + settings.refine):  # the reported numbers are taken where they have converged
         chk = step_check(case, param, cfg, settings, theta, chk_plants)
-        counter.value_plants += round((5 + settings.nudges) * chk["n"] * config.dt / cfg.dt)
+        counter.value_plants += round((5 + settings.nudges) * chk["n"] * step_of(config) / step_of(cfg))
         checks.append(chk)
-        say(f"[tune] step check on {chk['n']} plants, dt = {cfg.dt:g} s against {chk['dt_fine']:g} s: largest change "
+        say(f"[tune] step check on {chk['n']} plants, dt = {step_of(cfg):g} s against {chk['dt_fine']:g} s: largest change "
             f"{chk['worst']:.3g} ({'passed' if chk['passed'] else 'failed'}; limit max({settings.dt_tol:g}, chaos floor "
             f"{max(chk['chaos_floor'].values()):.3g}), counts {chk['counts_coarse']} vs {chk['counts_fine']})")
         if chk["passed"]:
             break
-        cfg = dataclasses.replace(cfg, dt=cfg.dt / 4)
+        cfg = at_step(cfg, step_of(cfg) / 4)
     if progress:
         progress(settings.rounds + 1, total, "step check")
     held = {}
-    eval_cfg = dataclasses.replace(config, dt=checks[-1]["dt"])
+    eval_cfg = at_step(config, checks[-1]["dt"])
     if settings.heldout and n_set > 1:
-        hp = plant_values(spec, HELDOUT_OFFSET, np.arange(settings.heldout))
+        hp = plant_values(spec, HELDOUT_OFFSET, np.arange(settings.heldout), rig)
         held = heldout(case, param, eval_cfg, settings, {"start": theta0, "tuned": theta}, hp)
-        counter.value_plants += round(2 * settings.heldout * config.dt / eval_cfg.dt)
+        counter.value_plants += round(2 * settings.heldout * step_of(config) / step_of(eval_cfg))
     if progress:
         progress(total, total, "held-out check")
-    return Result(theta, theta0, gains_dict(param, theta, ev), st, checks, held, eval_cfg.dt, _n(plants),
+    return Result(theta, theta0, gains_dict(param, theta, ev), st, checks, held, step_of(eval_cfg), _n(plants),
                   time.time() - t_start, bound_for(st, n_set, settings.pool if pool is not None else 0, settings))
