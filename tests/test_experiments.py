@@ -137,6 +137,31 @@ def test_tuning_tail_probes_breach_runs_and_tail_step(tmp_path):
     assert jnp.isfinite(out["fwd_grad_norm"])
 
 
+def test_batch_shape_short_is_bit_identical_where_nothing_is_chaotic():
+    """experiments/batch_shape.py on 0.2 s: one batch of 16 and two of 8 give the same bits."""
+    from experiments import batch_shape
+
+    res = batch_shape.main(["--n", "16", "--T", "0.2"])
+    assert res["bit_identical"] and res["max_rel_diff"] == 0.0 and res["n"] == 16
+
+
+@pytest.mark.slow  # a short rig tune and nine rig runs (about 40 s): out of CI for the suite's time
+def test_rig_scenario_tuning_short_tunes_on_the_rig_and_judges_on_all_three_cases(tmp_path):
+    """experiments/rig_scenario_tuning.py on 0.3 s: the scenario tuner runs on the rig (cost only),
+    and the paper's and the tuned gains are both run on rig Cases 1-3."""
+    from experiments import rig_scenario_tuning as rst
+
+    res = rst.main(["--out", str(tmp_path), "--short"])
+    hist = json.loads((tmp_path / "tune" / "history.json").read_text())
+    assert hist["rig"] and hist["work"]["jac_plants"] == 0
+    for which in ("paper", "tuned"):
+        assert set(res["nominal"][which]) == {"case1", "case2", "case3"}
+        for r in res["nominal"][which].values():
+            assert r["finite_runs"] == r["repeats"] == 1 and r["ise_mm2s"] > 0
+    assert res["nominal"]["paper"]["case2"]["ise_mm2s"] != res["nominal"]["tuned"]["case2"]["ise_mm2s"]
+    assert (tmp_path / "results.md").read_text().count("(unseen)") == 4
+
+
 @pytest.mark.slow  # three short tunes (about 50 s): out of CI for the suite's time
 def test_controller_comparison_short_tunes_each_law_and_plots_a_readable_pareto(tmp_path):
     """experiments/controller_comparison.py on a 0.2 s case: every law is tuned through ``phajax
