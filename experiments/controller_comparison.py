@@ -87,6 +87,8 @@ def figure(res: dict):
     ax.set_yscale("log")
     if max(xs) > 10 * min(xs):  # a log axis only where the efforts span a decade
         ax.set_xscale("log")
+    else:
+        ax.ticklabel_format(axis="x", style="plain", useOffset=False)
     ps.label(ax, x="median control effort Σu²·Ts over the window [V²·s]", y="median ISE over the window [mm²·s]",
              title=f"{res['heldout_plants']} held-out plants: each law tuned by the scenario tuner")
     ax.legend(fontsize=8, ncols=3, loc="upper center", bbox_to_anchor=(0.5, -0.18))
@@ -98,9 +100,17 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", required=True)
     ap.add_argument("--short", action="store_true", help="a tiny run (0.2 s horizon) for the tests")
     ap.add_argument("--laws", default=",".join(LAWS))
+    ap.add_argument("--plot-only", action="store_true", help="redraw pareto.png and comparison.md from OUT/comparison.json")
     a = ap.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
+    if a.plot_only:
+        res = json.loads((out / "comparison.json").read_text())
+        write_text(out / "comparison.md", table(res))
+        fig = figure(res)
+        save_figure(fig, out / "pareto.png")
+        plt.close(fig)
+        return res
     extra = SHORT if a.short else []
     res = {"case": "paper_sim_uncertain", "settings": "the [tuning] defaults" + (" (short)" if a.short else ""),
            "laws": {}}
