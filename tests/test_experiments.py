@@ -197,6 +197,10 @@ def test_scenario_heldout_short_compares_the_paper_and_a_gains_file_at_two_steps
         assert d["paper"]["n"] == d["tuned"]["n"] == 4 and d["tuned"]["nonfinite"] == 0
         assert d["tuned"]["median_ise_mm2s"] != d["paper"]["median_ise_mm2s"]  # the file's gains were used
     assert json.loads((tmp_path / "h.json").read_text()) == json.loads(json.dumps(out))
+    # on a [rig] case: the rig's plant sub-step, each plant its noise seed; one gain set only
+    rig = scenario_heldout.main([str(gains), "--case", "rig_case1_uncertain", "--n", "2", "--T", "0.3", "--steps", "1",
+                                 "--which", "tuned"])
+    assert list(rig) == ["2.5e-05"] and set(rig["2.5e-05"]) == {"tuned"} and rig["2.5e-05"]["tuned"]["n"] == 2
 
 
 @pytest.mark.slow  # a study's or benchmark's smoke run (10-28 s): out of CI for the suite's time
