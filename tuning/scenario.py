@@ -38,6 +38,11 @@ The loop, a few named functions on one typed :class:`State`:
 Values and Jacobians of every plant's residual and constraints come from one vmapped, jit-compiled
 forward-mode pass (``jax.jacfwd(…, has_aux=True)`` through :func:`phajax.batches.metrics_fn`, one
 tangent per gain).
+
+What runs is a simulation (a :class:`~phajax.simulate.SimConfig`) or the virtual rig (a
+:class:`~phajax.rig.case.RigSetup`: every plant its own noise key, no stiffness constraint since its
+controller is sampled, and ``solver = "cma"`` there because its tangents explode); :func:`step_of`
+and :func:`at_step` give and change the integration step of either.
 """
 
 from __future__ import annotations
