@@ -347,42 +347,33 @@ def calibrated_toml(prob: Problem, values: dict, case_path: str, out_dir: Path, 
     comments = {(t, k): "set on the command line (--gains/--set)" for t, kv in tables.items() for k in kv}
     fr = [float(x) for x in rc.core.plant.friction]
     offs = [float(rc.rig.sensors.pressure_offset1), float(rc.rig.sensors.pressure_offset2)]
+    fitted: set = set()
+
+    def put(t, key, v, text):  # a fitted entry; the first fitted part of it replaces a command-line comment
+        tables.setdefault(t, {})[key] = v
+        if (t, key) not in fitted:
+            comments[(t, key)] = ""
+            fitted.add((t, key))
+        comments[(t, key)] += f" {text};"
+
     for k in prob.keys:
         v = values[k.name]
         se = stderr.get(k.name)
         note = f"fitted: ± {se:.3g} (1 s.e.)" if se is not None else "fitted: NOT identifiable from these runs (fit.json)"
         if not reliable:
             note += ", UNRELIABLE: the tangent check failed (fit.json)"
-        if k.kind == "plant":
-            tables.setdefault("plant", {})[k.field] = v
-            comments[("plant", k.field)] = note
+        if k.kind in ("plant", "mismatch", "gain"):
+            put({"plant": "plant", "mismatch": "model_mismatch", "gain": "controller"}[k.kind], k.field, v, note)
         elif k.kind == "friction":
             fr[FRICTION_FIELDS.index(k.field)] = v
-            tables.setdefault("plant", {})["friction"] = fr
-            if not comments.get(("plant", "friction"), "").startswith(" γ"):
-                comments[("plant", "friction")] = ""
-            comments[("plant", "friction")] += f" γ{k.field[1]} {note};"
-        elif k.kind == "mismatch":
-            tables.setdefault("model_mismatch", {})[k.field] = v
-            comments[("model_mismatch", k.field)] = note
-        elif k.kind == "gain":
-            tables.setdefault("controller", {})[k.field] = v
-            comments[("controller", k.field)] = note
+            put("plant", "friction", fr, f"γ{k.field[1]} {note}")
+        elif k.kind == "rig" and k.field.startswith("pressure_offset"):
+            offs[int(k.field[-1]) - 1] = v
+            put("rig", "pressure_offset", offs, f"{k.field[-1]}: {note}")
         elif k.kind == "rig":
-            if k.field.startswith("pressure_offset"):
-                offs[int(k.field[-1]) - 1] = v
-                tables.setdefault("rig", {})["pressure_offset"] = offs
-                if not comments.get(("rig", "pressure_offset"), "").startswith(" offset"):
-                    comments[("rig", "pressure_offset")] = ""
-                comments[("rig", "pressure_offset")] += f" offset {k.field[-1]}: {note};"
-            else:
-                name = next(r for r, spec in RIG_KEYS.items() if spec[1] == k.field)
-                tables.setdefault("rig", {})[name] = v
-                comments[("rig", name)] = note
+            put("rig", next(r for r, spec in RIG_KEYS.items() if spec[1] == k.field), v, note)
         else:
-            name = next(n for n, (f, _) in INITIAL.items() if f == k.field)
-            tables.setdefault("initial", {})[name] = v
-            comments[("initial", name)] = note
+            put("initial", next(n for n, (f, _) in INITIAL.items() if f == k.field), v, note)
     rel = os.path.relpath(Path(case_path).resolve(), Path(out_dir).resolve())
     lines = ["# Written by `phajax calibrate` (tuning/calibrate.py): the fitted values over the case below.",
              f"# Runs: {', '.join(r.path for r in prob.runs)}; {prob.mode} loop. SI units.",
