@@ -440,6 +440,38 @@ def _steps(h, key):
     return [r[key] for r in ok], [r["best_cost"] for r in ok]
 
 
+def pareto_figure(res: dict):
+    """Median and p99 held-out ISE against the median effort: one legend entry per gain set (no
+    annotations to overlap), the naive run's iterates as small dots, medians so that a gain set whose
+    tail diverges does not stretch an axis over 16 decades (issue 14)."""
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.8), layout="constrained")
+    colors = {"spc": "C3", "rnc": "C0", "bdc": "C2"}
+    xs = []
+    for k, (name, r) in enumerate(res["heldout"].items()):
+        mk = ("o" if name.endswith("paper") else "*" if "gradient" in name else "x" if name.endswith("naive")
+              else "sPD^v<>"[k % 7])
+        for ax, stat in ((axes[0], "median"), (axes[1], "p99")):
+            x, y = r["effort_V2s"]["median"], r["ise_mm2s"][stat]
+            xs.append(x)
+            ax.scatter(x, y, color=colors[r["controller"]], marker=mk, s=60, label=name if stat == "median" else None)
+    for j, it in enumerate(res["iterates"]):
+        for ax, stat in ((axes[0], "median"), (axes[1], "p99")):
+            ax.scatter(it["effort_V2s"]["median"], it["ise_mm2s"][stat], color="C3", marker=".", alpha=0.6,
+                       label="iterates of the naive run" if stat == "median" and j == 0 else None)
+    for ax, stat in ((axes[0], "median"), (axes[1], "p99")):
+        ax.set_yscale("log")
+        if xs and max(xs) > 10 * min(xs):
+            ax.set_xscale("log")
+        else:
+            ax.ticklabel_format(axis="x", style="plain", useOffset=False)
+        ax.set(xlabel="control effort Σu²Ts over the window, median [V²·s]",
+               ylabel=f"ISE over the window, {stat} [mm²·s]", title=f"{stat} ISE over the held-out plants")
+    fig.legend(loc="outside lower center", ncols=4, fontsize=7)
+    fig.suptitle(f"Held-out plants ({res['config']['heldout']}); dots: iterates of the naive run "
+                 f"(on the first {res['config']['iterate_plants']})")
+    return fig
+
+
 def figures(res: dict, out: Path) -> list:
     paths = []
     runs = res["runs"]
@@ -460,34 +492,7 @@ def figures(res: dict, out: Path) -> list:
     paths.append(save_figure(fig, out / "tuning_baselines.png"))
     plt.close(fig)
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
-    colors = {"spc": "C3", "rnc": "C0", "bdc": "C2"}
-    short = {"SPC naive": "SPC naive", "SPC paper": "SPC paper", "SPC tuned from naive (gradient)": "SPC grad",
-             "SPC from naive, CMA-ES best": "SPC CMA", "SPC from naive, random best": "SPC random",
-             "SPC tuned from paper (gradient)": "SPC grad/paper", "RNC paper": "RNC paper",
-             "RNC tuned from paper (gradient)": "RNC grad/paper", "BDC paper": "BDC paper",
-             "BDC tuned from paper (gradient)": "BDC grad/paper"}
-    for name, r in res["heldout"].items():
-        mk = ("o" if name.endswith("paper") else "*" if "gradient" in name else
-              "x" if name.endswith("naive") else "s")
-        for ax, stat in ((axes[0], "mean"), (axes[1], "median")):
-            x, y = r["effort_V2s"][stat], r["ise_mm2s"][stat]
-            ax.scatter(x, y, color=colors[r["controller"]], marker=mk, s=60)
-            ax.annotate(short.get(name, name), (x, y), fontsize=7, xytext=(4, 3), textcoords="offset points")
-    for it in res["iterates"]:
-        for ax, stat in ((axes[0], "mean"), (axes[1], "median")):
-            ax.scatter(it["effort_V2s"][stat], it["ise_mm2s"][stat], color="C3", marker=".", alpha=0.6)
-            ax.annotate(f"it. {it.get('iterate', it.get('step', 0) - 1)}",
-                        (it["effort_V2s"][stat], it["ise_mm2s"][stat]), fontsize=6,
-                        color="C3", xytext=(3, -8), textcoords="offset points")
-    for ax, stat in ((axes[0], "mean"), (axes[1], "median")):
-        ax.set(yscale="log", xlabel=f"control effort Σu²Ts over the window, {stat} [V²·s]",
-               ylabel=f"ISE over the window, {stat} [mm²·s]", title=f"{stat} over the held-out plants")
-    axes[0].set_xscale("log")
-    axes[1].ticklabel_format(axis="x", style="plain", useOffset=False)
-    fig.suptitle(f"Held-out plants ({res['config']['heldout']}); red dots: iterates of the naive run "
-                 f"(on the first {res['config']['iterate_plants']})")
-    fig.tight_layout()
+    fig = pareto_figure(res)
     paths.append(save_figure(fig, out / "tuning_pareto.png"))
     plt.close(fig)
 

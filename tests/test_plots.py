@@ -116,3 +116,31 @@ def test_label_refuses_an_axis_without_a_unit():
             ps.label(ax, x="time", y="e1 [mm]")
     finally:
         matplotlib.pyplot.close(fig)
+
+
+def test_the_tuning_study_pareto_names_gain_sets_in_a_legend_and_fits():
+    """experiments/tuning_study.py's Pareto figure (issue 14: it overlapped its labels and spanned
+    1e0-1e16): every gain set in one legend, no annotations, medians on a plain axis, all text inside."""
+    import matplotlib.pyplot as plt
+
+    from experiments.tuning_study import pareto_figure
+
+    def r(c, med, p99, eff):
+        return {"controller": c, "ise_mm2s": {"median": med, "p99": p99}, "effort_V2s": {"median": eff}}
+
+    res = {"heldout": {"SPC naive": r("spc", 1e-2, 1e-1, 3.385), "SPC paper": r("spc", 2e-4, 2e-2, 3.39),
+                       "SPC tuned from paper (gradient)": r("spc", 2e-4, 2e-2, 3.39),
+                       "RNC paper": r("rnc", 1.7e-3, 9e-3, 3.388), "BDC paper": r("bdc", 4e-3, 6e-3, 3.3905),
+                       "SPC from naive, CMA-ES best": r("spc", 5e-7, 1e3, 3.393)},
+           "iterates": [{"effort_V2s": {"median": 3.384}, "ise_mm2s": {"median": 1e-3, "p99": 1e-2}}],
+           "config": {"heldout": 10000, "iterate_plants": 1000}}
+    fig = pareto_figure(res)
+    try:
+        assert ps.text_outside(fig) == []
+        assert not any(ax.texts for ax in fig.axes)  # no annotations that could overlap
+        names = [t.get_text() for t in fig.legends[0].get_texts()]
+        assert set(res["heldout"]) | {"iterates of the naive run"} == set(names)
+        for ax in fig.axes:
+            assert ax.get_xscale() == "linear" and "[" in ax.get_xlabel() and "[" in ax.get_ylabel()
+    finally:
+        plt.close(fig)
