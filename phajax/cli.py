@@ -864,12 +864,16 @@ def build_parser() -> argparse.ArgumentParser:
                                    "the recorded u). Writes calibrated.toml, fit.json and plots (docs/calibration.md).")
     k.add_argument("case", metavar="CASE", help="TOML case with a [rig] section: the controller and gains that made the runs")
     k.add_argument("--data", action="append", metavar="RUN.csv", help="a run file (repeat for a joint fit; phajax/runs.py)")
+    k.add_argument("--table", metavar="TABLE.toml", default=None,
+                   help="fit to a table of summary metrics (MAX, ISE, ITAE per controller; docs/calibration.md) instead of runs")
     k.add_argument("--fit", required=True, metavar="KEY[,KEY...]", help="case keys to fit, e.g. friction.4,rig.motor_tau")
     out_opt(k, "calibrate")
     k.add_argument("--open-loop", action="store_true", help="drive the plant with the recorded u instead of replaying the controller")
-    k.add_argument("--jacobian", choices=["auto", "exact", "secant"], default="auto", help="exact (jacfwd), secant, or exact with the secant fallback")
+    k.add_argument("--jacobian", choices=["auto", "exact", "secant"], default=None,
+                   help="exact (jacfwd), secant, or exact with the secant fallback (default: auto for runs, secant for --table)")
     k.add_argument("--max-evals", type=int, default=None, help="the solver's budget of residual evaluations (default: 30)")
-    k.add_argument("--secant-step", type=float, default=1e-2, help="the secant Jacobian's step in ln(value)")
+    k.add_argument("--secant-step", type=float, default=None,
+                   help="the secant Jacobian's step in ln(value) (default: 0.01 for runs, 0.05 for --table)")
     k.add_argument("--verbose", action="store_true", help="print the fit's details")
     k.set_defaults(func=_cmd_calibrate)
 

@@ -281,20 +281,29 @@ class Problem:
         return g
 
     def params(self) -> list:
-        rc = RigCase(self.loaded.case, self.loaded.rig.params)
-        out = []
-        for k in self.keys:
-            v = value_of(rc, k)
-            if k.log:
-                if v <= 0:
-                    raise CaseError(f"--fit {k.name}: the case's value {v!r} is not > 0; a log-space fit needs a "
-                                    "positive start (set one in the case)")
-                lo, hi = max(k.lo, v / LOG_SPAN), min(k.hi, v * LOG_SPAN)  # the case's parse keeps v <= k.hi
-                out.append(lsq.Param(k.name, v, lo, hi, True))
-            else:
-                span = LOG_SPAN * k.scale
-                out.append(lsq.Param(k.name, v, v - span, v + span, False, k.scale))
-        return out
+        return params_of(self.loaded, self.keys)
+
+    @property
+    def source(self) -> str:
+        return f"Runs: {', '.join(r.path for r in self.runs)}; {self.mode} loop"
+
+
+def params_of(loaded: LoadedCase, keys) -> list:
+    """The keys as :class:`tuning.lsq.Param`: the case's values as the start, the bounds of LOG_SPAN."""
+    rc = RigCase(loaded.case, loaded.rig.params)
+    out = []
+    for k in keys:
+        v = value_of(rc, k)
+        if k.log:
+            if v <= 0:
+                raise CaseError(f"--fit {k.name}: the case's value {v!r} is not > 0; a log-space fit needs a "
+                                "positive start (set one in the case)")
+            lo, hi = max(k.lo, v / LOG_SPAN), min(k.hi, v * LOG_SPAN)  # the case's parse keeps v <= k.hi
+            out.append(lsq.Param(k.name, v, lo, hi, True))
+        else:
+            span = LOG_SPAN * k.scale
+            out.append(lsq.Param(k.name, v, v - span, v + span, False, k.scale))
+    return out
 
 
 def problem(case: str, data: list, fit: str, *, open_loop: bool = False, raw: dict | None = None) -> Problem:
@@ -376,7 +385,7 @@ def calibrated_toml(prob: Problem, values: dict, case_path: str, out_dir: Path, 
             put("initial", next(n for n, (f, _) in INITIAL.items() if f == k.field), v, note)
     rel = os.path.relpath(Path(case_path).resolve(), Path(out_dir).resolve())
     lines = ["# Written by `phajax calibrate` (tuning/calibrate.py): the fitted values over the case below.",
-             f"# Runs: {', '.join(r.path for r in prob.runs)}; {prob.mode} loop. SI units.",
+             f"# {prob.source}. SI units.",
              f"include = {rel!r}".replace("'", '"'), ""]
     for t, kv in tables.items():
         lines.append(f"[{t}]")
@@ -464,11 +473,20 @@ def run_cli(args, raw: dict | None = None, changed: dict | None = None) -> int:
 
     if args.max_evals is not None and args.max_evals < 1:
         raise CaseError(f"--max-evals = {args.max_evals!r}: must be a whole number > 0")
-    if not (0 < args.secant_step < 1):
+    if args.secant_step is not None and not (0 < args.secant_step < 1):
         raise CaseError(f"--secant-step = {args.secant_step!r}: must be in (0, 1) (a step in ln value)")
+    if getattr(args, "table", None) is not None:
+        if args.data:
+            raise CaseError("--table with --data: fit either to a table of summary metrics or to run files, not both")
+        if args.open_loop:
+            raise CaseError("--table with --open-loop: a table's numbers come from closed-loop runs")
+        from . import table_fit
+
+        return table_fit.run_cli(args, raw, changed)
     prob = problem(args.case, args.data or [], args.fit, open_loop=args.open_loop, raw=raw)
     t0 = time.perf_counter()
-    f, sims = calibrate(prob, jacobian=args.jacobian, max_evals=args.max_evals or 30, secant_step=args.secant_step)
+    f, sims = calibrate(prob, jacobian=args.jacobian or "auto", max_evals=args.max_evals or 30,
+                        secant_step=args.secant_step or 1e-2)
     wall = time.perf_counter() - t0
     out = Path(args.out)
     fj = fit_json(prob, f, sims)

@@ -141,12 +141,17 @@ def _acf_lag(r: np.ndarray) -> int:
     return min(lag, n // 4)
 
 
-def _covariance(A: np.ndarray, r: np.ndarray, groups: np.ndarray, p: int, rank_rtol: float, hac: bool):
+def _covariance(A: np.ndarray, r: np.ndarray, groups: np.ndarray, p: int, rank_rtol: float, hac: bool,
+                floor: float = 0.0):
     """(AᵀA)⁺ B (AᵀA)⁺ with B = Σ_c Σ_|l|<=L_c w_l Σ_t g_t g_{t−l}ᵀ, g_t = A_t·r_t, Bartlett weights
     w_l = 1 − |l|/(L_c + 1) (Newey–West), per channel c, times n/(n − p). L_c is the channel's
     residual correlation length (:func:`_acf_lag`; 0 without ``hac``: the heteroscedastic White form,
-    which for white residuals of one channel is σ²(AᵀA)⁻¹)."""
+    which for white residuals of one channel is σ²(AᵀA)⁻¹). ``floor``: no row's residual counts as
+    smaller than this in the covariance (a data set whose own resolution is known, e.g. a table's
+    rounding: a fit that matches it exactly is not known better than that resolution)."""
     n = A.shape[0]
+    if floor > 0:
+        r = np.where(r < 0, -1.0, 1.0) * np.maximum(np.abs(r), floor)
     sigma, lags = {}, {}
     B = np.zeros((p, p))
     dof = n / max(n - p, 1)
@@ -227,7 +232,8 @@ def identifiability(A: np.ndarray, names: Sequence[str], stderr_x: np.ndarray, *
 def fit(residual: Callable, params: Sequence[Param], groups: Sequence, *, jacobian: str = "auto",
         secant_step: float = 1e-2, explode: float = 1e8, max_nfev: int = 50, ftol: float = 1e-10,
         xtol: float = 1e-10, gtol: float = 1e-10, rank_rtol: float = 1e-8, null_rtol: float = 1e-6,
-        se_limit: float = 0.5, hac: bool = True, tangent_rtol: float = 0.2, verbose: Optional[Callable] = None) -> Fit:
+        se_limit: float = 0.5, hac: bool = True, tangent_rtol: float = 0.2, residual_floor: float = 0.0,
+        verbose: Optional[Callable] = None) -> Fit:
     """Minimise ½‖residual(values)‖² over the parameters ``params``.
 
     *Main arguments*: ``residual`` maps a jnp vector of values (natural units, order of ``params``)
@@ -240,7 +246,8 @@ def fit(residual: Callable, params: Sequence[Param], groups: Sequence, *, jacobi
     ``gtol`` scipy's; ``rank_rtol``, ``null_rtol``, ``se_limit`` see :func:`identifiability`;
     ``hac`` the covariance allows for residuals correlated in time (Newey–West, :func:`_covariance`);
     ``tangent_rtol`` the largest relative gap between the exact and the secant Jacobian at the
-    optimum for the fit to count as smooth (else ``identifiability["warning"]``);
+    optimum for the fit to count as smooth (else ``identifiability["warning"]``); ``residual_floor`` the
+    smallest residual a row counts with in the covariance (the data's resolution, :func:`_covariance`);
     ``verbose(i, cost)`` is called after each Jacobian.
 
     *Returns* a :class:`Fit`. *Raises* ``ValueError`` when the residual is not finite at the start.
@@ -323,7 +330,7 @@ def fit(residual: Callable, params: Sequence[Param], groups: Sequence, *, jacobi
             den = max(na[j], ns[j], floor)
             check[q.name] = 0.0 if den == 0 else float(np.linalg.norm(A[:, j] - Js[:, j]) / den)
     smooth = all(g <= tangent_rtol for g in check.values())
-    cov, undetermined, sigma, lags = _covariance(A, r, groups, p, rank_rtol, hac)
+    cov, undetermined, sigma, lags = _covariance(A, r, groups, p, rank_rtol, hac, residual_floor)
     se_x = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     se_x = np.where(undetermined, np.inf, se_x)
     vals = np.asarray(to_values(jnp.asarray(x)))
