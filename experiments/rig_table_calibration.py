@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 import tomllib
 from pathlib import Path
@@ -49,7 +50,7 @@ def fitted_cases(calibrated: Path, out: Path) -> dict:
     for name, path in CASES.items():
         p = out / f"{name}.toml"
         write_text(p, f"# rig {name} with the Table 1 fit of {calibrated} (experiments/rig_table_calibration.py)\n"
-                      f"include = {json.dumps(str(Path(path).resolve()))}\n\n" + to_toml(raw))
+                      f"include = {json.dumps(os.path.relpath(Path(path).resolve(), out.resolve()))}\n\n" + to_toml(raw))
         paths[name] = p
     return paths
 
