@@ -103,6 +103,12 @@ def test_cli_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
         (["--data", str(good), "--fit", "m", "--set", "plant.m=-1"], "plant.m"),
         (["--data", str(good), "--fit", "m", "--set", "rig.nope=1"], "nope"),
     ]
+    assert_each_exits_2(case, cases, tmp_path, capsys)
+
+
+def assert_each_exits_2(case, cases, tmp_path, capsys):
+    """Each (argv, words) of ``calibrate CASE argv``: exit 2, one line on stderr holding ``words``,
+    no output folder (also used by tests/test_calibrate_table.py)."""
     for i, (argv, words) in enumerate(cases):
         out = tmp_path / f"out{i}"
         rc = main(["calibrate", case, *argv, "--out", str(out)])

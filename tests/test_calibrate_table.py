@@ -19,6 +19,8 @@ from phajax.cli import main
 from phajax.rig.experiment import PAPER_TABLES
 from tuning import table_fit as tf
 
+from test_calibrate import assert_each_exits_2  # noqa: E402  (tests/ is on sys.path under pytest)
+
 
 def _case(path, T=1.0, friction=None):
     lines = [f'include = "{case_file("rig_case1")}"', "[sim]", f"T = {T}", f"window = [{T / 2}, {T}]"]
@@ -81,13 +83,7 @@ def test_bad_tables_exit_2_and_write_nothing(tmp_path, capsys):
         (["--table", str(good), "--fit", "m", "--open-loop"], "--open-loop"),
         (["--table", str(good), "--fit", "friction.9"], "friction.9: unknown key"),
     ]
-    for i, (argv, words) in enumerate(cases):
-        out = tmp_path / f"out{i}"
-        rc = main(["calibrate", case, *argv, "--out", str(out)])
-        err = capsys.readouterr().err.strip()
-        assert rc == 2, (argv, err)
-        assert len(err.splitlines()) == 1 and words in err, (argv, err)
-        assert not out.exists()
+    assert_each_exits_2(case, cases, tmp_path, capsys)
 
 
 def test_a_table_made_by_the_rig_gives_its_values_back(tmp_path):

@@ -395,6 +395,20 @@ def calibrated_toml(prob: Problem, values: dict, case_path: str, out_dir: Path, 
     return "\n".join(lines)
 
 
+def fitted_values(f: lsq.Fit, params: list) -> dict:
+    """The part of fit.json every calibration writes: keys, values, standard errors, start, bounds."""
+    return {
+        "keys": f.names,
+        "values": f.values,
+        "stderr": f.stderr,
+        "stderr_fit_coordinate": f.stderr_x,
+        "fit_coordinate": {q.name: ("ln" if q.log else f"value / {q.scale:g}") for q in params},
+        "start": {q.name: q.start for q in params},
+        "bounds": {q.name: [q.lo, q.hi] for q in params},
+        "correlation": f.corr,
+    }
+
+
 def fit_json(prob: Problem, f: lsq.Fit, sims: list) -> dict:
     params = prob.params()
     per_run = []
@@ -407,14 +421,7 @@ def fit_json(prob: Problem, f: lsq.Fit, sims: list) -> dict:
         per_run.append(d)
     return {
         "mode": f"{prob.mode} loop",
-        "keys": f.names,
-        "values": f.values,
-        "stderr": f.stderr,
-        "stderr_fit_coordinate": f.stderr_x,
-        "fit_coordinate": {q.name: ("ln" if q.log else f"value / {q.scale:g}") for q in params},
-        "start": {q.name: q.start for q in params},
-        "bounds": {q.name: [q.lo, q.hi] for q in params},
-        "correlation": f.corr,
+        **fitted_values(f, params),
         "residual_rms": per_run,
         "residual_rms_units": {"y": "m", "p1": "Pa", "p2": "Pa"},
         "channel_scales": prob.scales,
