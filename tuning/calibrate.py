@@ -470,6 +470,29 @@ def plots(prob: Problem, sims: list, out: Path) -> list:
     return paths
 
 
+class _Bar:
+    """The fit's progress on stderr: one step per Jacobian, out of the solver's budget (a fit that
+    converges ends early); nothing with ``--quiet``."""
+
+    def __init__(self, args, budget: int):
+        from phajax.progress import Progress
+
+        self.bar = None if getattr(args, "quiet", False) else Progress(budget, label="calibrate", unit="iterations")
+        self.budget = budget
+
+    def step(self, i: int, cost: float):
+        if self.bar is not None:
+            self.bar.update(min(i, self.budget), "" if cost != cost else f"cost {cost:.4g}")
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
+def progress_bar(args, budget: int) -> _Bar:
+    return _Bar(args, budget)
+
+
 def run_cli(args, raw: dict | None = None, changed: dict | None = None) -> int:
     """The body of ``phajax calibrate`` (phajax/cli.py registers the subcommand). ``raw``: the case as
     the command line changed it; ``changed``: just those changes (written into calibrated.toml)."""
@@ -492,8 +515,10 @@ def run_cli(args, raw: dict | None = None, changed: dict | None = None) -> int:
         return table_fit.run_cli(args, raw, changed)
     prob = problem(args.case, args.data or [], args.fit, open_loop=args.open_loop, raw=raw)
     t0 = time.perf_counter()
+    bar = progress_bar(args, args.max_evals or 30)
     f, sims = calibrate(prob, jacobian=args.jacobian or "auto", max_evals=args.max_evals or 30,
-                        secant_step=args.secant_step or 1e-2)
+                        secant_step=args.secant_step or 1e-2, verbose=bar.step)
+    bar.close()
     wall = time.perf_counter() - t0
     out = Path(args.out)
     fj = fit_json(prob, f, sims)

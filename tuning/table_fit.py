@@ -314,8 +314,10 @@ def run_cli(args, raw: dict | None = None, changed: dict | None = None) -> int:
 
     prob = problem(args.case, args.table, args.fit, raw=raw)
     t0 = time.perf_counter()
+    bar = cal.progress_bar(args, args.max_evals or 30)
     f, start, end, check = calibrate(prob, jacobian=args.jacobian or "secant", max_evals=args.max_evals or 30,
-                              secant_step=args.secant_step or DEFAULT_SECANT_STEP)
+                                     secant_step=args.secant_step or DEFAULT_SECANT_STEP, verbose=bar.step)
+    bar.close()
     wall = time.perf_counter() - t0
     out = Path(args.out)
     tol = 0.15
@@ -335,7 +337,7 @@ def run_cli(args, raw: dict | None = None, changed: dict | None = None) -> int:
     print("  controller  metric     table   simulated  ratio")
     for a, b in zip(start, end):
         if "ratio" in b:
-            print(f"  {b['controller'].upper():10s}  {b['metric']:9s} {b['table']:7.3f}  {b['simulated']:9.3f}  "
+            print(f"  {b['controller'].upper():10s}  {b['metric']:9s} {b['table']:7.4g}  {b['simulated']:9.4g}  "
                   f"{b['ratio']:5.2f}   (start {a['ratio']:.2f})")
         else:
             print(f"  {b['controller'].upper():10s}  inside kb: {'holds' if b['holds'] else 'DOES NOT HOLD'} "
