@@ -870,7 +870,7 @@ def build_parser() -> argparse.ArgumentParser:
     out_opt(k, "calibrate")
     k.add_argument("--open-loop", action="store_true", help="drive the plant with the recorded u instead of replaying the controller")
     k.add_argument("--jacobian", choices=["auto", "exact", "secant"], default=None,
-                   help="exact (jacfwd), secant, or exact with the secant fallback (default: auto for runs, secant for --table)")
+                   help="exact (jacfwd), secant, or exact with the secant fallback (default: auto)")
     k.add_argument("--max-evals", type=int, default=None, help="the solver's budget of residual evaluations (default: 30)")
     k.add_argument("--secant-step", type=float, default=None,
                    help="the secant Jacobian's step in ln(value) (default: 0.01 for runs, 0.05 for --table)")

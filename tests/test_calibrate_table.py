@@ -149,3 +149,14 @@ def test_the_fits_step_guard_is_the_loaders(tmp_path):
         want = max(rate for rate, _ in modes.values())
         got = float(p.stiffest_rate(jnp.asarray([q.start for q in p.params()])))
         assert got == pytest.approx(want, rel=1e-12)
+
+
+@pytest.mark.slow
+def test_bench_calibrate_reports_the_iteration_ratio_for_runs_and_for_a_table():
+    """benchmarks/bench_calibrate.py on a 0.1 s horizon, run files and --table: JSON ratios > 1."""
+    from benchmarks import bench_calibrate
+
+    for extra in ([], ["--table"]):
+        out = bench_calibrate.main(["--T", "0.1", "--repeats", "1", "--keys", "friction.4,friction.6", *extra])
+        assert out["mode"] == ("table (three laws)" if extra else "closed loop")
+        assert out["iteration_over_simulation"] > 1 and out["secant_iteration_over_simulation"] > 1

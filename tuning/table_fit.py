@@ -20,9 +20,14 @@ fit.json; exit status 1 when not).
 
 The runs keep the rig's sensor noise at the case's seed (the table's numbers were measured with
 noise; a fixed seed is a common random number, so the residual is a deterministic function of the
-keys). The default Jacobian is the secant with a step of 0.05 in ln(value): over 20 s the rig's
-forward tangents explode (docs/rig.md), and MAX is read through the 5 µm encoder, so a 1 % step
-can move it by less than one count (0.190 mm is 38 counts). The generic machinery, standard errors
+keys). The Jacobian is lsq.fit's default: exact (forward mode), the secant where it is unhealthy,
+and the tangent check at the optimum. On Table 1 at the shipped rig the exact Jacobian of the 20 s
+runs is finite and its column norms agree with the secant's (step 0.05 in ln) within 0.4–6 % on
+eight of ten keys (the two smallest columns, h2 and τ_m at about 1 % of the largest, by 38 % and
+14 %), and it costs 7.4 simulations
+of the table against 13 for the secant with ten keys (`python -m benchmarks.bench_calibrate --table`).
+The secant's default step here is 0.05, not the runs' 0.01: MAX is read through the 5 µm encoder,
+so a 1 % step can move it by less than one count (0.190 mm is 38 counts). The generic machinery, standard errors
 and identifiability report are :func:`tuning.lsq.fit`'s, with one channel ("table") and no
 time-series correction (the rows are not a time series).
 """
@@ -211,7 +216,7 @@ def comparison(prob: TableProblem, ms: dict) -> list:
     return out
 
 
-def calibrate(prob: TableProblem, *, jacobian: str = "secant", max_evals: int = 30,
+def calibrate(prob: TableProblem, *, jacobian: str = "auto", max_evals: int = 30,
               secant_step: float = DEFAULT_SECANT_STEP, verbose=None):
     """Fit; returns (:class:`tuning.lsq.Fit`, the comparison at the start, the comparison at the optimum)."""
     params = prob.params()
@@ -315,7 +320,7 @@ def run_cli(args, raw: dict | None = None, changed: dict | None = None) -> int:
     prob = problem(args.case, args.table, args.fit, raw=raw)
     t0 = time.perf_counter()
     bar = cal.progress_bar(args, args.max_evals or 30)
-    f, start, end, check = calibrate(prob, jacobian=args.jacobian or "secant", max_evals=args.max_evals or 30,
+    f, start, end, check = calibrate(prob, jacobian=args.jacobian or "auto", max_evals=args.max_evals or 30,
                                      secant_step=args.secant_step or DEFAULT_SECANT_STEP, verbose=bar.step)
     bar.close()
     wall = time.perf_counter() - t0
