@@ -11,7 +11,9 @@
    seed 2 for 3 s (``RECORD``), written as run files by ``phajax simulate --export-csv``.
 3. **Calibrate** (``phajax calibrate --open-loop``): from the uncalibrated model (``rig.toml``'s
    nominal values, ``OUT/start.toml``), fit friction.1, friction.4, friction.6 and rig.motor_tau
-   jointly on both runs (y, p1, p2).
+   jointly on both runs (y, p1, p2). ``--stages 2`` (default): first on the runs' first ``PREFIX``
+   seconds (``OUT/calibrate_prefix``), then on the whole runs from that fit (``OUT/calibrate``);
+   ``--stages 1``: the whole runs from the start at once.
 4. **Two tuning cases**: (a) *calibrated* (``OUT/calibrated_uncertain.toml``): the calibrated case
    with ``rig_case1_uncertain.toml``'s spreads, except friction.1, .4, .6, which get uniform ±
    max(``K_SE`` · s.e., ``FLOOR`` · value) around their fitted values; rig.motor_tau is not an
@@ -46,6 +48,7 @@ from phajax.case import case_file, load, read_toml
 from phajax.cli import main as phajax_main
 from phajax.io import write_json, write_text
 from phajax.reproduce.rig import run_case
+from phajax.runs import read_run, write_run
 from tuning import scenario as sc
 from tuning.parameterisation import Parameterisation
 
@@ -58,6 +61,8 @@ FIT = ("friction.1", "friction.4", "friction.6", "rig.motor_tau")
 RIG_DT = 2.5e-5  # s: rig_case1_uncertain.toml's sub-step (the step guard refuses 5e-5 for stiff plants)
 RECORD = ((1, 4.0), (2, 3.0))  # (seed, length in s)
 SHORT_RECORD = ((1, 0.4), (2, 0.3))
+PREFIX = 1.0  # s: the two-stage calibration's first stage fits the runs' first second
+SHORT_PREFIX = 0.2
 K_SE = 3.0  # the calibrated case's friction spread: ± K_SE standard errors ...
 FLOOR = 0.05  # ... but at least ± 5 % of the fitted value
 JUDGE_SPREAD = 0.10  # the plants around the true rig: ± 10 % on m, beta_e, Ct, friction.1..6
@@ -133,13 +138,34 @@ def write_start(out: Path, T: float) -> Path:
     return p
 
 
-def calibrate(out: Path, runs: list, T: float, max_evals: int) -> dict:
-    start = write_start(out, T)
-    rc = phajax_main(["calibrate", str(start), *sum((["--data", str(r)] for r in runs), []), "--fit", ",".join(FIT),
-                      "--out", str(out / "calibrate"), "--open-loop", "--max-evals", str(max_evals), "--quiet"])
+def truncate_run(src: Path, dst: Path, T: float) -> Path:
+    """The first ``T`` seconds of a run file (the same rows, bit for bit)."""
+    r = read_run(src)
+    n = int(round(T / r.dt)) + 1
+    cols = {c: getattr(r, c) for c in ("yd", "p1", "p2") if getattr(r, c) is not None}
+    return write_run(dst, r.t[:n], r.y[:n], r.u[:n], **{c: v[:n] for c, v in cols.items()})
+
+
+def _fit(case: Path, runs: list, out: Path, max_evals: int) -> dict:
+    rc = phajax_main(["calibrate", str(case), *sum((["--data", str(r)] for r in runs), []), "--fit", ",".join(FIT),
+                      "--out", str(out), "--open-loop", "--max-evals", str(max_evals), "--quiet"])
     if rc != 0:
         raise RuntimeError(f"phajax calibrate exited {rc}")
-    return json.loads((out / "calibrate" / "fit.json").read_text())
+    return json.loads((out / "fit.json").read_text())
+
+
+def calibrate(out: Path, runs: list, T: float, max_evals: int, prefix) -> tuple:
+    """Open-loop fit of FIT from the uncalibrated model. With ``prefix`` (s), two stages: first on the
+    runs' first ``prefix`` seconds, then on the whole runs from that fit (a continuation: over 4 s the
+    open-loop position drifts so far from the model's start that the one-stage fit stops in a local
+    minimum; docs/calibration.md, "Calibrate, then tune"). Returns (the final fit, the first stage's or None)."""
+    start = write_start(out, T)
+    first = None
+    if prefix:
+        cut = [truncate_run(r, out / "record" / f"{Path(r).stem}_first{prefix:g}s.csv", prefix) for r in runs]
+        first = _fit(start, cut, out / "calibrate_prefix", max_evals)
+        start = out / "calibrate_prefix" / "calibrated.toml"
+    return _fit(start, runs, out / "calibrate", max_evals), first
 
 
 def spread(value: float, stderr) -> tuple | None:
@@ -262,6 +288,13 @@ def report(res: dict) -> str:
         rows.append(f"| {k} [{unit}] | {NOMINAL[k] * c:.4g} | {TRUE[k] * c:.4g} | {f['values'][k] * c:.5g} ± "
                     f"{'undetermined' if se is None else f'{se * c:.3g}'} | {z} | "
                     f"{'fixed (not an uncertainty key)' if k == 'rig.motor_tau' else ('shipped ±30 %' if w is None else f'{w * c:.4g}')} |")
+    rows += ["", f"Stages: {res['stages']}" + ("" if fs is None else
+             f" (first on the runs' first {res['prefix_s']:g} s, {fs['iterations']} iterations: "
+             + ", ".join(f"{k} {fs['values'][k] * scale.get(k, (1.0,))[0]:.5g}" for k in FIT) + ")")
+             + ". Residual RMS (y in µm, pressures in kPa): "
+             + "; ".join(f"run {i + 1} {r['rms_y'] * 1e6:.3g}, {r['rms_p1'] / 1e3:.3g}, {r['rms_p2'] / 1e3:.3g}"
+                         for i, r in enumerate(f["residual_rms"]))
+             + (f". Tangent check: {f['tangent_check_warning']}" if f["tangent_check_warning"] else ". Tangent check smooth.")]
     j = res["judge"]
     rows += ["", f"**Nominal true rig** (rig Case 1, mean over {res['repeats']} noise seeds; Δ: relative change at a "
              f"quarter of the {j['dt'] * 1e6:g} µs sub-step):", "",
@@ -303,7 +336,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--short", action="store_true", help="tiny horizons and budgets, for the tests")
     ap.add_argument("--repeats", type=int, default=3, help="noise seeds on the nominal true rig (default 3)")
     ap.add_argument("--plants", type=int, default=250, help="plants drawn around the true rig (default 250)")
-    ap.add_argument("--max-evals", type=int, default=40, help="the calibration's residual-evaluation budget")
+    ap.add_argument("--max-evals", type=int, default=40, help="the calibration's residual-evaluation budget (each stage)")
+    ap.add_argument("--stages", type=int, choices=(1, 2), default=2,
+                    help="2 (default): calibrate on the runs' first PREFIX seconds, then on the whole runs; 1: the whole runs only")
     a = ap.parse_args(argv)
     if a.repeats < 1 or a.plants < 1 or a.max_evals < 1:
         ap.error("--repeats, --plants and --max-evals must be >= 1")
@@ -315,7 +350,8 @@ def main(argv=None) -> dict:
     true_unc = write_true_rig_uncertain(out, true_rig)
     runs = record(out, true_rig, plan)
     t0 = time.time()
-    fit = calibrate(out, runs, plan[0][1], 8 if a.short else a.max_evals)
+    fit, first = calibrate(out, runs, plan[0][1], 8 if a.short else a.max_evals,
+                           None if a.stages == 1 else (SHORT_PREFIX if a.short else PREFIX))
     cal_s = time.time() - t0
     cal_case, widths = write_calibrated_uncertain(out, fit)
     settings = SHORT if a.short else BUDGET
@@ -335,7 +371,13 @@ def main(argv=None) -> dict:
                    "condition_number": fit["identifiability"]["condition_number"],
                    "identifiability": fit["identifiability"]["keys"],
                    "error_in_stderr": {k: None if fit["stderr"][k] is None else (fit["values"][k] - TRUE[k]) / fit["stderr"][k]
-                                       for k in FIT}},
+                                       for k in FIT},
+                   "tangent_check_warning": fit["identifiability"].get("warning"),
+                   "residual_rms": fit["residual_rms"]},
+           "stages": a.stages, "prefix_s": None if first is None else (SHORT_PREFIX if a.short else PREFIX),
+           "first_stage": None if first is None else {"values": first["values"], "stderr": first["stderr"],
+                                                      "iterations": first["iterations"],
+                                                      "tangent_check_warning": first["identifiability"].get("warning")},
            "tuning_spread": widths, "k_se": K_SE, "floor": FLOOR, "budget": settings, "tunes": tunes,
            "repeats": 1 if a.short else a.repeats, "judge_spread": JUDGE_SPREAD, "judge_seed": JUDGE_SEED, "judge": j,
            "buys": {"nominal_ise_ratio": j["nominal"]["uncalibrated"]["ise_mm2s"] / j["nominal"]["calibrated"]["ise_mm2s"],
