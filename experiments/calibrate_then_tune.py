@@ -274,7 +274,7 @@ def fmt_se(v):
 
 
 def report(res: dict) -> str:
-    f = res["fit"]
+    f, fs = res["fit"], res["first_stage"]
     scale = {"rig.motor_tau": (MM, "ms")}
     rows = [f"**Calibration** (open loop, {f['iterations']} iterations, {f['simulations']} simulations, "
             f"{res['calibrate_wall_s']:.0f} s; condition number {f['condition_number']:.3g}):", "",
