@@ -1,6 +1,6 @@
 """Calibrate, then tune: the loop a user runs on a rig whose true parameters the tuner never sees (issue 13, item 4).
 
-    python -m experiments.calibrate_then_tune --out out/calibrate_then_tune            # the measurement (≈ 25 min)
+    python -m experiments.calibrate_then_tune --out out/calibrate_then_tune            # the measurement (≈ 18 min on 2 shared cores)
     python -m experiments.calibrate_then_tune --out out/ctt_short --short              # tiny, for the tests
 
 1. **The true rig** (``OUT/true_rig.toml``): rig Case 1 (``phajax/cases/rig_case1.toml``) with hidden
