@@ -439,7 +439,10 @@ def _default_case() -> Path:
 
 
 def _cmd_calibrate(args) -> int:
-    from tuning.calibrate import run_cli  # the command's body (docs/calibration.md)
+    if args.table is not None:  # the command's body: runs or a table (docs/calibration.md)
+        from tuning.table_fit import run_cli
+    else:
+        from tuning.calibrate import run_cli
 
     from . import case as case_mod
 

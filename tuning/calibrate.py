@@ -470,6 +470,14 @@ def plots(prob: Problem, sims: list, out: Path) -> list:
     return paths
 
 
+def check_args(args):
+    """The options both calibrations share (tuning.table_fit.run_cli checks them too)."""
+    if args.max_evals is not None and args.max_evals < 1:
+        raise CaseError(f"--max-evals = {args.max_evals!r}: must be a whole number > 0")
+    if args.secant_step is not None and not (0 < args.secant_step < 1):
+        raise CaseError(f"--secant-step = {args.secant_step!r}: must be in (0, 1) (a step in ln value)")
+
+
 class _Bar:
     """The fit's progress on stderr: one step per Jacobian, out of the solver's budget (a fit that
     converges ends early); nothing with ``--quiet``."""
@@ -501,18 +509,7 @@ def run_cli(args, raw: dict | None = None, changed: dict | None = None) -> int:
 
     from phajax.io import write_json, write_text
 
-    if args.max_evals is not None and args.max_evals < 1:
-        raise CaseError(f"--max-evals = {args.max_evals!r}: must be a whole number > 0")
-    if args.secant_step is not None and not (0 < args.secant_step < 1):
-        raise CaseError(f"--secant-step = {args.secant_step!r}: must be in (0, 1) (a step in ln value)")
-    if getattr(args, "table", None) is not None:
-        if args.data:
-            raise CaseError("--table with --data: fit either to a table of summary metrics or to run files, not both")
-        if args.open_loop:
-            raise CaseError("--table with --open-loop: a table's numbers come from closed-loop runs")
-        from . import table_fit
-
-        return table_fit.run_cli(args, raw, changed)
+    check_args(args)
     prob = problem(args.case, args.data or [], args.fit, open_loop=args.open_loop, raw=raw)
     t0 = time.perf_counter()
     bar = progress_bar(args, args.max_evals or 30)

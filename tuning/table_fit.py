@@ -312,10 +312,16 @@ def plot(prob: TableProblem, start: list, end: list, tolerance: float, out: Path
 
 
 def run_cli(args, raw: dict | None = None, changed: dict | None = None) -> int:
-    """``phajax calibrate CASE --table TABLE.toml --fit ... --out DIR`` (called by tuning.calibrate.run_cli)."""
+    """``phajax calibrate CASE --table TABLE.toml --fit ... --out DIR`` (phajax/cli.py picks it for --table)."""
     import time
 
     from phajax.io import write_json, write_text
+
+    cal.check_args(args)
+    if args.data:
+        raise CaseError("--table with --data: fit either to a table of summary metrics or to run files, not both")
+    if args.open_loop:
+        raise CaseError("--table with --open-loop: a table's numbers come from closed-loop runs")
 
     prob = problem(args.case, args.table, args.fit, raw=raw)
     t0 = time.perf_counter()
