@@ -81,6 +81,7 @@ def test_convergence_study_short(tmp_path):
         assert errs[-1] < 1e-3 * r["radau"]["max_abs_e1_mm"]
 
 
+@pytest.mark.slow  # a smoke run of a study or a second path (CI time; run with --runslow)
 def test_robustness_study_short(tmp_path):
     from experiments import robustness
 

@@ -4,6 +4,7 @@ figures, and the numbers its conclusion rests on hold."""
 import json
 
 import numpy as np
+import pytest
 
 from experiments.notebooks._common import jsonable
 
@@ -77,6 +78,7 @@ def test_stability_conditions_theorem1_fails_where_the_loop_is_stable(tmp_path):
     assert max(e[0] for e in r["no_friction_eig_at_rest"]) > 0 > max(e[0] for e in p["eig_at_rest"])
 
 
+@pytest.mark.slow  # a smoke run of a study or a second path (CI time; run with --runslow)
 def test_time_scales_reduced_model_closes_in_as_beta_grows(tmp_path):
     from experiments.notebooks import time_scales as nb
 
@@ -115,6 +117,7 @@ def test_remark6_gradient_signs_match_the_sweeps(tmp_path):
     assert all(x["peak_over_bound"] < 1 for x in r["r_sweep"] + r["rho_sweep"] if not x["breached"])
 
 
+@pytest.mark.slow  # a smoke run of a study or a second path (CI time; run with --runslow)
 def test_gradient_health_good_on_short_horizons_rough_after_a_breach(tmp_path):
     from experiments.notebooks import gradient_health as nb
 

@@ -268,6 +268,7 @@ def test_bad_rig_input_is_one_line_exit_2_nothing_written(tmp_path, capsys, rig,
     assert not out.exists()
 
 
+@pytest.mark.slow  # a smoke run of a study or a second path (CI time; run with --runslow)
 def test_rig_reproduction_smoke(tmp_path):
     from experiments import rig_reproduction
 
@@ -295,6 +296,7 @@ def test_rig_reproduction_smoke(tmp_path):
     assert cli_main(["reproduce", "rig", "--out", str(tmp_path / "cli"), "--T", "0.3", "--repeats", "0"]) == 2
 
 
+@pytest.mark.slow  # a smoke run of a study or a second path (CI time; run with --runslow)
 def test_rig_calibration_smoke(tmp_path):
     from experiments import rig_calibration
 

@@ -122,7 +122,7 @@ BREACHED_START = {"sim": {"T": 0.2, "window": [0.0, 0.2]}, "controller": {"kind"
                                   "initial.v": {"dist": "uniform", "low": 0.0, "high": 0.02}}}  # plants 1, 3: s(0) > rho
 
 
-@pytest.mark.parametrize("grad", ["fwd", "secant"])
+@pytest.mark.parametrize("grad", ["fwd", pytest.param("secant", marks=pytest.mark.slow)])  # secant: CI time
 def test_the_gradient_skips_breached_plants(grad):
     lc, p = parse(BREACHED_START), Parameterisation("spc")
     pr = PROBLEMS.get(lc, p, Objective(), 4, 0, grad)  # the stored Problem the carry test's tune() reuses
@@ -263,6 +263,7 @@ def test_bad_tuning_input_names_the_key(table, key):
     assert key in str(err.value)
 
 
+@pytest.mark.slow  # a smoke run of a study or a second path (CI time; run with --runslow)
 def test_cli_tune_short_writes_gains_that_simulate_loads(tmp_path):
     case = tmp_path / "c.toml"
     case.write_text("""

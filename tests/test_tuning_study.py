@@ -92,6 +92,7 @@ def test_gradient_tuner_history_counts_gradients_candidates_and_validation(tiny,
     assert "set_scale" not in pr.__dict__  # the recording patches nothing on the Problem
 
 
+@pytest.mark.slow  # a smoke run of a study or a second path (CI time; run with --runslow)
 def test_gradient_tuner_stops_at_the_budget(tiny, tmp_path):
     lc, p, pr, _, cfg = tiny
     s = Settings(steps=50, samples=2, val_samples=2, val_every=1, lr=0.1)
