@@ -47,6 +47,7 @@ from phajax import controllers
 from phajax.case import LoadedCase, load, parse
 from phajax.errors import CaseError
 from phajax.rig import RigCase, simulate_rig
+from phajax.rig.experiment import controller_cases
 from phajax.stability import RK4_REAL_BOUND
 
 from . import calibrate as cal
@@ -130,10 +131,10 @@ class TableProblem:
         key = jax.random.PRNGKey(self.loaded.rig.seed)
         vals = [values[i] for i in range(len(self.keys))]
         out = {}
-        for name, rc in self.cases.items():
-            keys = [k for k in self.keys if k.kind != "gain" or k.field in rc.core.gains._fields]
-            vv = [v for k, v in zip(self.keys, vals) if k.kind != "gain" or k.field in rc.core.gains._fields]
-            out[name] = simulate_rig(cal.with_values(rc, keys, vv), self.loaded.rig.config, key, save=False).metrics
+        for name, rc in self.cases.items():  # a gain key moves the laws that have that gain
+            kv = [(k, v) for k, v in zip(self.keys, vals) if k.kind != "gain" or k.field in rc.core.gains._fields]
+            rc = cal.with_values(rc, [k for k, _ in kv], [v for _, v in kv])
+            out[name] = simulate_rig(rc, self.loaded.rig.config, key, save=False).metrics
         return out
 
     def stiffest_rate(self, values):
@@ -187,11 +188,10 @@ def problem(case: str, table: str, fit: str, *, raw: dict | None = None) -> Tabl
         raise CaseError(f"case {case!r}: calibrate --table needs a [rig] case (the table's numbers are the rig's)")
     rows = read_table(table)
     keys = cal.keys_of(fit, loaded)
-    h1, h2 = loaded.case.gains.h1, loaded.case.gains.h2
-    cases = {}
-    for name in dict.fromkeys(r.controller for r in rows):
-        g = loaded.case.gains if name == loaded.controller else controllers.get(name).preset()._replace(h1=h1, h2=h2)
-        cases[name] = RigCase(dataclasses.replace(loaded.case, gains=g), loaded.rig.params)
+    # the laws as `phajax reproduce rig` runs them; the case's own law with the case's gains (--gains, --set)
+    cases = controller_cases(loaded, tuple(dict.fromkeys(r.controller for r in rows)))
+    if loaded.controller in cases:
+        cases[loaded.controller] = RigCase(loaded.case, loaded.rig.params)
     for k in keys:
         if k.kind == "gain" and not any(k.field in rc.core.gains._fields for rc in cases.values()):
             raise CaseError(f"--fit {k.name}: no controller of the table has the gain {k.field!r}")
