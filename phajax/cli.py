@@ -20,6 +20,7 @@ import sys
 import time
 from pathlib import Path
 
+from . import xla_flags
 from .errors import CaseError, positive_whole, whole
 
 EXIT_OK, EXIT_BAD_INPUT, EXIT_DIVERGED = 0, 2, 3
@@ -890,6 +891,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    if argv is None:  # the command itself (not a call from Python): one host device per core
+        xla_flags.host_devices()  # before anything starts a JAX backend
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     if not argv:  # bare `phajax`: the usage and the commands, as a usage error

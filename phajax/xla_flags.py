@@ -54,3 +54,40 @@ def configure(environ=None) -> bool:
             pass
     env["XLA_FLAGS"] = merged(env.get("XLA_FLAGS", ""))
     return True
+
+
+DEVICE_FLAG = "--xla_force_host_platform_device_count"
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the OS reports it)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def host_devices(environ=None) -> bool:
+    """One XLA host (CPU) device per usable core, for the ``phajax`` command's own runs.
+
+    XLA:CPU runs one program on one core; a batch split between host devices is what fills the
+    others (docs/performance.md: 2.1× for a 256-plant cost pass on 2 cores). ``phajax montecarlo``
+    deals its chunks to every local device, and the scenario tuner splits its passes between them
+    (:func:`tuning.scenario.compute_devices`); every other command runs on the first device as
+    before, and no value depends on the device count. A count already in ``XLA_FLAGS`` is kept (so
+    ``XLA_FLAGS=--xla_force_host_platform_device_count=1`` restores one device). Returns True when
+    the flag will take effect (no JAX backend has started yet). Called by :func:`phajax.cli.main`
+    when it runs as the command, not at import: a program that imports phajax (or calls
+    ``cli.main(argv)``) keeps XLA's own default of one host device.
+    """
+    env = os.environ if environ is None else environ
+    if environ is None:
+        try:
+            from jax._src import xla_bridge
+
+            if xla_bridge.backends_are_initialized():
+                return False
+        except (ImportError, AttributeError):
+            pass
+    env["XLA_FLAGS"] = merged(env.get("XLA_FLAGS", ""), (f"{DEVICE_FLAG}={usable_cores()}",))
+    return True

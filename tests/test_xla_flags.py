@@ -21,3 +21,15 @@ def test_without_opting_in_xla_flags_are_left_alone():
         before = dict(env)
         assert not xla_flags.configure(env)
         assert env == before
+
+
+def test_the_command_makes_one_host_device_per_core_unless_the_user_set_a_count():
+    env = {"XLA_FLAGS": "--foo"}
+    assert xla_flags.host_devices(env)
+    assert env["XLA_FLAGS"] == f"--foo --xla_force_host_platform_device_count={xla_flags.usable_cores()}"
+    env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
+    xla_flags.host_devices(env)
+    assert env["XLA_FLAGS"] == "--xla_force_host_platform_device_count=1"  # the user's count wins
+    env = {}
+    xla_flags.host_devices(env)
+    assert env["XLA_FLAGS"] == f"--xla_force_host_platform_device_count={xla_flags.usable_cores()}"

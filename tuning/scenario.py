@@ -36,8 +36,10 @@ The loop, a few named functions on one typed :class:`State`:
 * :func:`step_check` — the result at a quarter of the step; :func:`heldout` — an independent sample.
 
 Values and Jacobians of every plant's residual and constraints come from one vmapped, jit-compiled
-forward-mode pass (``jax.jacfwd(…, has_aux=True)`` through :func:`phajax.batches.metrics_fn`, one
-tangent per gain).
+forward-mode pass (``jax.jvp`` vmapped over the basis, as ``jax.jacfwd(…, has_aux=True)`` builds it,
+through :func:`phajax.batches.metrics_fn`, one tangent per gain). The stiffest mode comes from a pass
+of its own (:meth:`Evaluator._lam`). Cost passes on many plants or many θ are dealt to every local
+CPU device (the ``phajax`` command makes one per core); every value is that of one device.
 
 What runs is a simulation (a :class:`~phajax.simulate.SimConfig`) or the virtual rig (a
 :class:`~phajax.rig.case.RigSetup`: every plant its own noise key, no stiffness constraint since its
@@ -229,10 +231,12 @@ class Evaluator:
     Batches are padded to a multiple of ``pad`` so that a growing set compiles rarely.
     """
 
-    def __init__(self, case, param: Parameterisation, config, settings: Settings, pad: int = 8):
+    def __init__(self, case, param: Parameterisation, config, settings: Settings, pad: int = 8, devices=None):
         """``config``: a :class:`~phajax.simulate.SimConfig` (the simulation at its step) or a
-        :class:`~phajax.rig.case.RigSetup` (the virtual rig: each plant needs its ``_key``)."""
+        :class:`~phajax.rig.case.RigSetup` (the virtual rig: each plant needs its ``_key``).
+        ``devices``: where the batches run (default :func:`compute_devices`: every local CPU device)."""
         self.case, self.param, self.config, self.s, self.pad = case, param, config, settings, pad
+        self.devices = tuple(devices) if devices is not None else compute_devices()
         self.rig = isinstance(config, RigSetup)
         self.kb = case.kb
         self.e1_0 = case.x0.x1 - case.reference(jnp.asarray(0.0)).yd
@@ -245,7 +249,12 @@ class Evaluator:
                             "continuous loop's fastest mode does not bound its step; use 0 on a [rig] case "
                             "(its default there)")
 
-        def one(theta, plant_case, key):
+        def lam_of(theta, plant_case):
+            c = dataclasses.replace(plant_case, gains=param.to_gains(theta, self.kb, self.e1_0))
+            return stiffest_mode(c, observer) if kappa > 0 else jnp.zeros(())
+
+        def one(theta, plant_case, key, lam):
+            """One plant's outputs; ``lam`` its :func:`stiffest_mode` at θ (computed apart: see _lam)."""
             gains = param.to_gains(theta, self.kb, self.e1_0)
             c = dataclasses.replace(plant_case, gains=gains)
             m = sim(c, key)
@@ -254,7 +263,6 @@ class Evaluator:
             else:
                 ge, gs = m.peak_abs_e1 / plant_case.kb, m.max_s_over_rho
             ratios = [ge / lim] + ([gs / lim] if m.has_barrier else [])
-            lam = stiffest_mode(c, observer) if kappa > 0 else jnp.zeros(())
             if kappa > 0:
                 ratios.append(lam * dt / kappa)
             if settings.u_max > 0:
@@ -272,6 +280,8 @@ class Evaluator:
             return out, aux
 
         self._one = one
+        self._lam_of = lam_of
+        self._one_full = lambda th, c, k: one(th, c, k, lam_of(th, c))  # noqa: E731 (one device, as a whole)
         self._fns = {}
 
     @property
@@ -290,12 +300,53 @@ class Evaluator:
     def _fn(self, kind, in_axes):
         key = (kind, jax.tree.structure(in_axes), tuple(jax.tree.leaves(in_axes)))
         if key not in self._fns:
-            f = (lambda th, c, k: self._one(th, c, k)[1]) if kind != "jac" else jax.jacfwd(self._one, has_aux=True)
-            f = jax.vmap(f, in_axes=(None, in_axes, 0))
-            if kind == "many":  # a population of θ on the same plants: one call of P·n runs
-                f = jax.vmap(f, in_axes=(0, None, None))
+            if kind == "jac":  # the tangents along the rows of `basis`: jax.jacfwd's own construction
+                def cols(th, c, k, lam, dlam, basis):
+                    # λ enters as its value plus its θ-gradient times the step: exactly λ at θ, tangent dλ·t
+                    g = lambda x: self._one(x, c, k, lam + jnp.dot(dlam, x - th))  # noqa: E731
+                    push = partial(jax.jvp, g, (th,), has_aux=True)
+                    _, jac, aux = jax.vmap(lambda t: push((t,)), out_axes=(None, -1, None))(basis)
+                    return jac, aux
+
+                f = jax.vmap(cols, in_axes=(None, in_axes, 0, 0, 0, None))
+            elif kind in ("lam", "lam_many", "lam_jac"):
+                f = jax.vmap(jax.jacfwd(self._lam_of) if kind == "lam_jac" else self._lam_of, in_axes=(None, in_axes))
+                if kind == "lam_many":
+                    f = jax.vmap(f, in_axes=(0, None))
+            else:
+                f = jax.vmap(lambda th, c, k, lam: self._one(th, c, k, lam)[1], in_axes=(None, in_axes, 0, 0))
+                if kind == "many":  # a population of θ on the same plants: one call of P·n runs
+                    f = jax.vmap(f, in_axes=(0, None, None, 0))
             self._fns[key] = jax.jit(f)
         return self._fns[key]
+
+    def _lam(self, kind, theta, vals: dict):
+        """The stiffest mode of every plant at θ (``"lam"``: (n,); ``"lam_many"``: (P, n) for P θ;
+        ``"lam_jac"``: its θ-gradient (n, d)), in a pass of its own on the first device, with nothing
+        else in flight. Why apart: this is the only LAPACK call (the eigenvalues), and XLA:CPU hung
+        when passes containing it ran on two host devices while a third was dispatched (measured:
+        every thread idle, the result never signalled); the simulation passes that run split
+        between the devices are then pure XLA. Zeros without a stiffness constraint."""
+        n = _n(vals)
+        if self.s.stiffness <= 0:
+            shape = {"lam": (n,), "lam_many": (len(theta), n), "lam_jac": (n, np.size(theta))}[kind]
+            return np.zeros(shape)
+        _drain()
+        with jax.default_device(self.devices[0]):
+            c, ax, _ = self._batch(vals)
+            return np.asarray(self._fn(kind, ax)(jnp.asarray(theta, dtype=float), c))
+
+    def _launch(self, kind, theta, vals: dict, device, *extra):
+        """Dispatch one compiled pass on ``device`` (asynchronous: the result is a device array)."""
+        if device in _IN_FLIGHT:  # at most one pass in flight per device
+            jax.block_until_ready(_IN_FLIGHT.pop(device))
+        # the batch is built on the device that runs it: built on the first device, its small array ops
+        # queued behind that device's pass, and two passes took as long as one after the other (measured)
+        with jax.default_device(device):
+            c, ax, keys = self._batch(vals)
+            out = self._fn(kind, ax)(jnp.asarray(theta, dtype=float), c, keys, *extra)
+        _IN_FLIGHT[device] = out
+        return out
 
     def _batch(self, values: dict):
         """(batched case, its in_axes, the plants' noise keys: zeros for a simulation, which has none)."""
@@ -309,22 +360,34 @@ class Evaluator:
         return b.case, b.in_axes, keys
 
     def values(self, theta, values: dict, size: int | None = None) -> dict:
+        """Cost-only values on one device (a batch split between devices would put other plants in XLA's
+        vector-loop remainder and change their values: measured on 16 plants, 5e-6 in ISE at 2 s)."""
         vals, n = self._padded(values, size)
-        c, ax, keys = self._batch(vals)
-        out = self._fn("val", ax)(jnp.asarray(theta), c, keys)
+        out = self._launch("val", theta, vals, self.devices[0], self._lam("lam", theta, vals))
         return {k: np.asarray(v)[:n] for k, v in out.items()}
 
     def values_many(self, thetas, values: dict) -> dict:
-        """Cost-only values of P gain vectors (P, d) on the same plants, in one vmapped call: (P, n, …)."""
+        """Cost-only values of P gain vectors (P, d) on the same plants, in one vmapped call per device
+        (the population split between the devices): (P, n, …)."""
         vals, n = self._padded(values)
-        c, ax, keys = self._batch(vals)
-        out = self._fn("many", ax)(jnp.asarray(thetas, dtype=float), c, keys)
-        return {k: np.asarray(v)[:, :n] for k, v in out.items()}
+        thetas = np.asarray(thetas, dtype=float)
+        parts = np.array_split(np.arange(len(thetas)), min(len(self.devices), len(thetas)))
+        lam = self._lam("lam_many", thetas, vals)
+        outs = [self._launch("many", thetas[rows], vals, d, lam[rows]) for rows, d in zip(parts, self.devices)]
+        return {k: np.concatenate([np.asarray(o[k]) for o in outs])[:, :n] for k in outs[0]}
 
     def jacobian(self, theta, values: dict):
+        """Values and θ-Jacobians on ``values``, in one forward-mode pass on the first device.
+
+        Not split between devices, on purpose: each device running the primal and half the tangents
+        was 1.6× faster on two cores, but its tangents differ from one pass's in the last bit (a
+        share of 3 tangents is vectorised otherwise than 6), and SLSQP on this chaotic objective
+        amplifies that: the default run then took 4 rounds and 529 s instead of 3 and 297 s, and its
+        gains failed the quarter-step check (measured, docs/performance.md). The cost passes, which
+        split between devices bit for bit, are split instead."""
         vals, n = self._padded(values)
-        c, ax, keys = self._batch(vals)
-        jac, aux = self._fn("jac", ax)(jnp.asarray(theta), c, keys)
+        lam, dlam = self._lam("lam", theta, vals), self._lam("lam_jac", theta, vals)
+        jac, aux = self._launch("jac", theta, vals, self.devices[0], lam, dlam, np.eye(np.size(theta)))
         return {k: np.asarray(v)[:n] for k, v in aux.items()}, {k: np.asarray(v)[:n] for k, v in jac.items()}
 
     def jacobian_fd(self, theta, values: dict, step: float):
@@ -340,15 +403,56 @@ class Evaluator:
             jac[k] = np.where(ok.reshape((-1,) + (1,) * (d.ndim - 1)), d, 0.0)
         return {k: v[0] for k, v in out.items()}, jac
 
+    def pool_start(self, theta, values: dict, chunk: int) -> list:
+        """Dispatch cost-only passes on a large set, one vmapped call of ``chunk`` plants per chunk (the
+        last one padded), the chunks dealt round the devices; :func:`pool_finish` collects them."""
+        n = _n(values)
+        chunks = [self._padded(_take(values, np.arange(a, min(a + chunk, n))), chunk) for a in range(0, n, chunk)]
+        lams = [self._lam("lam", theta, vals) for vals, _ in chunks]  # before any chunk is in flight
+        handles, done = [], 0
+        for (vals, m), lam in zip(chunks, lams):
+            done += m
+            handles.append((self._launch("val", theta, vals, _next_device(self.devices), lam), m, done, n))
+        return handles
+
     def pool(self, theta, values: dict, chunk: int, progress=None) -> dict:
         """Cost-only values on a large set, one vmapped call per chunk of ``chunk`` plants."""
-        n = _n(values)
-        parts = []
-        for a in range(0, n, chunk):
-            parts.append(self.values(theta, _take(values, np.arange(a, min(a + chunk, n))), size=chunk))
-            if progress:
-                progress(min(a + chunk, n), n)
-        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        return pool_finish(self.pool_start(theta, values, chunk), progress)
+
+
+def pool_finish(handles: list, progress=None) -> dict:
+    """The values of :meth:`Evaluator.pool_start`'s chunks, in order (``progress(done, total)`` after each)."""
+    parts = []
+    for out, m, done, n in handles:
+        parts.append({k: np.asarray(v)[:m] for k, v in out.items()})
+        if progress:
+            progress(done, n)
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def compute_devices() -> tuple:
+    """The devices the tuner spreads its batches over: every local device if they are CPU devices
+    (``phajax`` makes one per core, :func:`phajax.xla_flags.host_devices`), else the first one (a
+    GPU runs a whole batch)."""
+    devs = jax.local_devices()
+    return tuple(devs) if all(d.platform == "cpu" for d in devs) else (devs[0],)
+
+
+_IN_FLIGHT: dict = {}  # device -> the last pass dispatched to it
+
+
+def _drain():
+    """Wait for every pass in flight."""
+    while _IN_FLIGHT:
+        jax.block_until_ready(_IN_FLIGHT.popitem()[1])
+
+
+_DEALT = [0]  # chunks dealt so far (round robin over the devices; the values do not depend on it)
+
+
+def _next_device(devices: tuple):
+    _DEALT[0] += 1
+    return devices[(_DEALT[0] - 1) % len(devices)]
 
 
 _EVALUATORS: dict = {}
@@ -709,7 +813,7 @@ def worst_plants(ev: Evaluator, theta, starts: dict, spec: unc.Spec, steps: int,
         def hsmooth(th, u, rest, key):
             vals = {**rest, **{k: lo[i] + u[i] * (hi[i] - lo[i]) for i, k in enumerate(keys)}}
             c = unc.apply(ev.case, {k: jnp.asarray(v) for k, v in vals.items()}).case
-            h = ev._one(th, c, key)[0]["h"]
+            h = ev._one_full(th, c, key)[0]["h"]
             v = jax.scipy.special.logsumexp(LSE_BETA * h) / LSE_BETA
             return v, v
 
@@ -739,7 +843,8 @@ def worst_plants(ev: Evaluator, theta, starts: dict, spec: unc.Spec, steps: int,
 
 
 def measure_jac_ratio(ev: Evaluator, theta, plants: dict, reps: int = 2) -> float:
-    """Wall time of value+Jacobian over cost-only on the same batch (both compiled first)."""
+    """Wall time of value+Jacobian over cost-only on the same batch (both compiled first; both run on
+    the first device)."""
     ev.values(theta, plants), ev.jacobian(theta, plants)
     tv = tj = float("inf")
     for _ in range(reps):
@@ -808,16 +913,21 @@ def step_check(case, param, config, settings: Settings, theta, plants: dict) -> 
     fine = at_step(config, step_of(config) / 4)
     s0 = dataclasses.replace(settings, stiffness=0.0)  # the stiffness is a constraint, not a metric
     coarse_ev = evaluator(case, param, config, s0)
-    a = coarse_ev.pool(theta, plants, settings.chunk)
-    b = evaluator(case, param, fine, s0).pool(theta, plants, settings.chunk)
+    eps = nudges(settings.nudges)
+    n = _n(plants)
+    copies = [nudged(case, plants, e) for e in eps]
+    # every pass dispatched before any is collected, so the devices share them
+    started = [coarse_ev.pool_start(theta, plants, settings.chunk),
+               evaluator(case, param, fine, s0).pool_start(theta, plants, settings.chunk)]
+    if eps:  # every nudged copy of the plants in one batched pass, then one summary per nudge
+        started.append(coarse_ev.pool_start(
+            theta, {k: np.concatenate([c[k] for c in copies]) for k in copies[0]}, settings.chunk))
+    a, b, *rest = [pool_finish(h) for h in started]
     sa, sb = summary(a), summary(b)
     rel = {k: abs(sa[k] - sb[k]) / max(abs(sb[k]), 1e-300) for k in STEP_METRICS}
     floor = dict.fromkeys(STEP_METRICS, 0.0)
-    eps = nudges(settings.nudges)
-    if eps:  # every nudged copy of the plants in one batched pass, then one summary per nudge
-        n = _n(plants)
-        copies = [nudged(case, plants, e) for e in eps]
-        allv = coarse_ev.pool(theta, {k: np.concatenate([c[k] for c in copies]) for k in copies[0]}, settings.chunk)
+    if eps:
+        allv = rest[0]
         for j in range(len(eps)):
             sn = summary({k: v[j * n:(j + 1) * n] for k, v in allv.items()})
             floor = {k: max(floor[k], abs(sn[k] - sa[k]) / max(abs(sa[k]), 1e-300)) for k in STEP_METRICS}
@@ -839,7 +949,8 @@ def step_check(case, param, config, settings: Settings, theta, plants: dict) -> 
 def heldout(case, param, config, settings: Settings, thetas: dict, plants: dict, progress=None) -> dict:
     """:func:`summary` of each named θ on an independent sample (cost only)."""
     ev = evaluator(case, param, config, settings)
-    return {name: summary(ev.pool(th, plants, settings.chunk, progress)) for name, th in thetas.items()}
+    started = {name: ev.pool_start(th, plants, settings.chunk) for name, th in thetas.items()}  # the devices share them
+    return {name: summary(pool_finish(h, progress)) for name, h in started.items()}
 
 
 # --- the loop -----------------------------------------------------------------------------------------------
