@@ -893,6 +893,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     if argv is None:  # the command itself (not a call from Python): one host device per core
         xla_flags.host_devices()  # before anything starts a JAX backend
+        xla_flags.compilation_cache()  # later runs load their compiled programs from disk
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     if not argv:  # bare `phajax`: the usage and the commands, as a usage error

@@ -33,3 +33,9 @@ def test_the_command_makes_one_host_device_per_core_unless_the_user_set_a_count(
     env = {}
     xla_flags.host_devices(env)
     assert env["XLA_FLAGS"] == f"--xla_force_host_platform_device_count={xla_flags.usable_cores()}"
+
+
+def test_the_commands_compilation_cache_folder_follows_the_users_environment():
+    assert xla_flags.compilation_cache({"JAX_COMPILATION_CACHE_DIR": ""}) is None  # turned off
+    assert xla_flags.compilation_cache({"JAX_COMPILATION_CACHE_DIR": "/x/y"}) == "/x/y"
+    assert xla_flags.compilation_cache({"XDG_CACHE_HOME": "/c"}) == "/c/phajax/xla"
