@@ -19,9 +19,9 @@ import platform
 import time
 
 # one XLA host device per core, so that a batch can be sharded over both (set before JAX starts)
-if "--xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                               f" --xla_force_host_platform_device_count={os.cpu_count()}").strip()
+from phajax import xla_flags  # noqa: E402
+
+xla_flags.host_devices()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

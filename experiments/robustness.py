@@ -17,13 +17,13 @@ XLA_FLAGS=--xla_force_host_platform_device_count=2 (the script sets it when not 
 from __future__ import annotations
 
 import argparse
-import os
 import time
 from pathlib import Path
 
-if __name__ == "__main__" and "--xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                               f" --xla_force_host_platform_device_count={os.cpu_count()}").strip()
+if __name__ == "__main__":  # one XLA host device per core (a count in XLA_FLAGS wins), before JAX starts
+    from phajax import xla_flags
+
+    xla_flags.host_devices()
 
 import jax  # noqa: E402
 

@@ -32,13 +32,13 @@ import hashlib
 import itertools
 import json
 import math
-import os
 import time
 from pathlib import Path
 
-if __name__ == "__main__" and "--xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                               f" --xla_force_host_platform_device_count={os.cpu_count()}").strip()
+if __name__ == "__main__":  # one XLA host device per core (a count in XLA_FLAGS wins), before JAX starts
+    from phajax import xla_flags
+
+    xla_flags.host_devices()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

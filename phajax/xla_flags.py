@@ -44,16 +44,20 @@ def configure(environ=None) -> bool:
     env = os.environ if environ is None else environ
     if env.get("PHAJAX_XLA_DEFAULTS", "0") != "1":
         return False
-    if environ is None:
-        try:
-            from jax._src import xla_bridge
-
-            if xla_bridge.backends_are_initialized():
-                return False
-        except (ImportError, AttributeError):  # a JAX without the check: set it anyway
-            pass
+    if environ is None and _backend_started():
+        return False
     env["XLA_FLAGS"] = merged(env.get("XLA_FLAGS", ""))
     return True
+
+
+def _backend_started() -> bool:
+    """Whether a JAX backend has started (XLA has then read its flags); False on a JAX without the check."""
+    try:
+        from jax._src import xla_bridge
+
+        return bool(xla_bridge.backends_are_initialized())
+    except (ImportError, AttributeError):
+        return False
 
 
 DEVICE_FLAG = "--xla_force_host_platform_device_count"
@@ -81,14 +85,8 @@ def host_devices(environ=None) -> bool:
     ``cli.main(argv)``) keeps XLA's own default of one host device.
     """
     env = os.environ if environ is None else environ
-    if environ is None:
-        try:
-            from jax._src import xla_bridge
-
-            if xla_bridge.backends_are_initialized():
-                return False
-        except (ImportError, AttributeError):
-            pass
+    if environ is None and _backend_started():
+        return False
     env["XLA_FLAGS"] = merged(env.get("XLA_FLAGS", ""), (f"{DEVICE_FLAG}={usable_cores()}",))
     return True
 

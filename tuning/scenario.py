@@ -50,6 +50,7 @@ and :func:`at_step` give and change the integration step of either.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import math
 import time
@@ -447,12 +448,11 @@ def _drain():
         jax.block_until_ready(_IN_FLIGHT.popitem()[1])
 
 
-_DEALT = [0]  # chunks dealt so far (round robin over the devices; the values do not depend on it)
+_DEALT = itertools.count()  # chunks dealt so far (round robin over the devices; the values do not depend on it)
 
 
 def _next_device(devices: tuple):
-    _DEALT[0] += 1
-    return devices[(_DEALT[0] - 1) % len(devices)]
+    return devices[next(_DEALT) % len(devices)]
 
 
 _EVALUATORS: dict = {}
