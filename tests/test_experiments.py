@@ -252,3 +252,41 @@ def test_rig_grad_cost_short_times_both_gradients_and_they_agree(tmp_path):
     gf, gs = np.asarray(res["grad_fwd"]), np.asarray(res["grad_secant"])
     assert np.isfinite(res["relative_gap"]) and res["relative_gap"] < 0.5, res["relative_gap"]
     assert gf @ gs / (np.linalg.norm(gf) * np.linalg.norm(gs)) > 0.9
+
+
+def test_stiffness_along_run_starts_at_an_independent_eigenanalysis_of_the_initial_state(tmp_path):
+    """The study's first sample is the frozen Jacobian at x0: its largest |λ| equals numpy's eigenvalues of
+    a central-difference Jacobian of the loop's rhs there (no jacfwd), and the tuner's smooth maximum
+    (tuning.scenario.stiffest_mode) lies within 2 % above it."""
+    import jax.numpy as jnp
+    from jax.flatten_util import ravel_pytree
+
+    import phajax
+    from experiments import stiffness_along_run as sar
+    from phajax import uncertainty as unc
+    from phajax.simulate import canonical, init, prepare, rhs
+    from tuning import scenario as sc
+
+    out = sar.main(["paper", "--n", "2", "--T", "0.05", "--out", str(tmp_path / "s.json")])
+    s = out["sets"]["paper"]
+    lc = phajax.load_case(sar.CASE)
+    spec = unc.parse(lc.uncertainty, lc.case)
+    vals = unc.draw(spec, np.arange(2), 2)
+    for i in range(2):
+        case = canonical(unc.index_case(unc.apply(lc.case, vals), i))
+        prep = prepare(case)
+        x0, unravel = ravel_pytree(init(case))
+        x0 = np.asarray(x0)
+        f = lambda x: np.asarray(ravel_pytree(rhs(case, 0.0, unravel(jnp.asarray(x)), prep=prep)[0])[0])  # noqa: E731
+        J = np.empty((x0.size, x0.size))
+        for j in range(x0.size):
+            h = 1e-6 * max(abs(x0[j]), 1e-3)
+            e = np.zeros_like(x0)
+            e[j] = h
+            J[:, j] = (f(x0 + e) - f(x0 - e)) / (2 * h)
+        lam_fd = np.max(np.abs(np.linalg.eigvals(J))) * lc.config.dt
+        assert s["lam_dt_initial"][i] == pytest.approx(lam_fd, rel=1e-4)
+        smooth = float(sc.stiffest_mode(case)) * lc.config.dt
+        assert s["lam_dt_initial"][i] <= smooth * (1 + 1e-9) <= s["lam_dt_initial"][i] * 1.02 + 1e-12
+        assert s["lam_dt_along"][i] >= s["lam_dt_initial"][i]
+    assert json.loads((tmp_path / "s.json").read_text()) == json.loads(json.dumps(out))
