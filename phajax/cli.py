@@ -539,10 +539,12 @@ def _print_heldout(res, s, loaded, say=print):
 
     for chk in res.step_checks:
         k = max(chk["rel_change"], key=lambda m: chk["rel_change"][m] / chk["allowed"][m])
+        joint = (f"; over all metrics the step's score {chk['joint_statistic']:.3g} against the nudges' largest "
+                 f"{chk['joint_nudge_max']:.3g}, a rank test at {1 / (chk['nudges'] + 1):.0%}") if chk["nudges"] else ""
         say(f"step check (dt = {chk['dt']:g} s against {chk['dt_fine']:g} s, {chk['n']} plants): {k} moved "
               f"{chk['rel_change'][k]:.2%}, {'passed' if chk['passed'] else 'failed'} (limit {s.dt_tol:.0%} or the "
               f"chaos floor, the largest change from {chk['nudges']} nudges of 1e-9 to each plant's mass: "
-              f"{chk['chaos_floor'][k]:.2%})")
+              f"{chk['chaos_floor'][k]:.2%}{joint})")
     from tuning.scenario import step_of
 
     chk = res.step_checks[-1]

@@ -290,3 +290,20 @@ def test_stiffness_along_run_starts_at_an_independent_eigenanalysis_of_the_initi
         assert s["lam_dt_initial"][i] <= smooth * (1 + 1e-9) <= s["lam_dt_initial"][i] * 1.02 + 1e-12
         assert s["lam_dt_along"][i] >= s["lam_dt_initial"][i]
     assert json.loads((tmp_path / "s.json").read_text()) == json.loads(json.dumps(out))
+
+
+def test_step_recheck_reproduces_the_check_a_tune_run_recorded(tmp_path):
+    """The script rebuilds the checked plants (the final scenario set and the most active pool plants)
+    from history.json alone: its check equals the run's own, number for number."""
+    from experiments import step_recheck
+
+    case = tmp_path / "c.toml"
+    case.write_text('[sim]\nT = 0.2\nwindow = [0.1, 0.2]\n[uncertainty]\nseed = 5\n'
+                    'm = { dist = "uniform", low = 6.4, high = 9.6 }\n[tuning]\nsamples = 2\npool = 8\nrounds = 1\n'
+                    'maxiter = 2\nchunk = 8\nheldout = 0\ncheck_plants = 3\nrefine = 0\nnudges = 3\n')
+    assert cli_main(["tune", str(case), "--out", str(tmp_path / "t"), "--quiet"]) == 0
+    rec = json.loads((tmp_path / "t" / "history.json").read_text())["step_checks"][0]
+    out = step_recheck.main([str(tmp_path / "t"), "--case", str(case), "--out", str(tmp_path / "r.json")])
+    assert out["n"] == rec["n"] and out["rel_change"] == rec["rel_change"] and out["chaos_floor"] == rec["chaos_floor"]
+    assert out["passed"] == rec["passed"] and out["joint_statistic"] == rec["joint_statistic"]
+    assert json.loads((tmp_path / "r.json").read_text()) == json.loads(json.dumps(out))

@@ -10,6 +10,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import phajax
 from phajax import uncertainty as unc
@@ -210,6 +212,44 @@ def test_the_step_check_fails_where_the_step_moves_a_metric_beyond_the_floor(set
     tight = sc.Settings(dt_tol=1e-12)  # far below RK4's error at 0.25 ms against 62.5 µs, far above the floor
     chk = sc.step_check(lc.case, PARAM, CFG, tight, theta0, plants)
     assert not chk["passed"] and chk["worst_over_allowed"] > 1.0
+
+
+def _per_metric_rule(step, nudges, dt_tol):  # the step check's earlier rule: each metric on its own
+    return all(step[k] <= max(dt_tol, max(m[k] for m in nudges)) for k in step)
+
+
+def test_the_joint_rank_test_holds_its_level_over_all_metrics_where_the_per_metric_rule_did_not():
+    """If the step were one more invisible perturbation (its changes drawn like the nudges'), the joint
+    test fails about 1/20 of sound results with 19 nudges, for 4 metrics together; the per-metric rule
+    it replaces failed about 1 − 0.95⁴ = 19 % of them."""
+    rng = np.random.default_rng(0)
+    keys = sc.STEP_METRICS
+    trials, joint_fails, old_fails = 4000, 0, 0
+    for _ in range(trials):
+        draws = np.exp(rng.normal(np.log(0.02), 1.0, size=(20, len(keys))))  # changes around 2 %, all alike
+        rows = [dict(zip(keys, r)) for r in draws]
+        joint_fails += not sc.joint_rank_test(rows[0], rows[1:], 0.01)[0]
+        old_fails += not _per_metric_rule(rows[0], rows[1:], 0.01)
+    assert joint_fails / trials <= 0.05 + 3 * (0.05 * 0.95 / trials) ** 0.5, joint_fails / trials
+    assert old_fails / trials > 0.12, old_fails / trials
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.lists(st.floats(0.0, 0.2), min_size=4, max_size=4), min_size=2, max_size=20))
+def test_every_result_the_per_metric_rule_passed_the_joint_test_passes(rows):
+    keys = sc.STEP_METRICS
+    step, nudges = dict(zip(keys, rows[0])), [dict(zip(keys, r)) for r in rows[1:]]
+    if _per_metric_rule(step, nudges, 0.01):
+        assert sc.joint_rank_test(step, nudges, 0.01)[0]
+
+
+def test_the_joint_rank_test_fails_a_step_far_above_every_nudge_and_is_the_plain_rule_without_nudges():
+    keys = sc.STEP_METRICS
+    nudges = [dict.fromkeys(keys, 0.02 + 0.001 * j) for j in range(19)]
+    assert sc.joint_rank_test(dict.fromkeys(keys, 0.02), nudges, 0.01)[0]
+    assert not sc.joint_rank_test({**dict.fromkeys(keys, 0.02), keys[1]: 0.2}, nudges, 0.01)[0]
+    assert sc.joint_rank_test(dict.fromkeys(keys, 0.009), [], 0.01)[0]
+    assert not sc.joint_rank_test({**dict.fromkeys(keys, 0.009), keys[0]: 0.011}, [], 0.01)[0]
 
 
 @pytest.mark.parametrize("kw, key", [

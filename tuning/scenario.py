@@ -135,7 +135,7 @@ class Settings:
     dt_tol: float = 0.01  # the quarter-step check: largest allowed relative change of a reported metric
     check_plants: int = 64  # most active pool plants re-simulated at a quarter step (besides S)
     refine: int = 1  # where the check fails, check again a quarter step finer (at most this many times)
-    nudges: int = 19  # the step check's chaos floor: invisible mass nudges (19: a rank test at 5 %; 0: none)
+    nudges: int = 19  # the step check's chaos floor: invisible mass nudges (19: a joint rank test at 5 %; 0: none)
     ascent: int = 0  # worst-plant search: the most active pool plants ascended by gradient per round (0: off)
     ascent_steps: int = 4  # normalised gradient steps on the plant parameters (in the box's unit coordinates)
 
@@ -897,11 +897,12 @@ def step_check(case, param, config, settings: Settings, theta, plants: dict) -> 
     """The reported metrics at the run's step (``config.dt``, or the rig's plant sub-step) and at a
     quarter of it on ``plants``, against the
     **chaos floor**: the same metrics at ``config.dt`` on the same plants with every plant's mass
-    scaled by 1 + ε, for ``nudges`` (19) invisible ε of about 1e-9. Passes if every metric moves with
-    the step by at most max(``dt_tol``, the largest change among the nudges) and no breach, kb
-    violation or non-finite run appears or vanishes. With 19 nudges this is a rank test at 5 %: if the
-    step's change were just another chaotic perturbation, it would exceed all 19 with probability
-    1/20. ``nudges = 0``: the plain ``dt_tol`` rule.
+    scaled by 1 + ε, for ``nudges`` (19) invisible ε of about 1e-9. Passes if the step moves the
+    metrics no more than the nudges do, judged over all metrics at once by :func:`joint_rank_test`
+    (with 19 nudges, a rank test at 5 % for the 4 metrics together), and no breach, kb violation or
+    non-finite run appears or vanishes. ``nudges = 0``: the plain ``dt_tol`` rule. The per-metric
+    view (``allowed`` = max(``dt_tol``, the largest nudge change), ``per_metric_passed``) is
+    reported beside it.
 
     Why a floor (docs/scenario_tuning.md, "The step check and chaos"): the closed loop on these
     plants is chaotic in its 16–20 s window. A 1e-12 relative change of one plant's mass moves its
@@ -917,21 +918,25 @@ def step_check(case, param, config, settings: Settings, theta, plants: dict) -> 
     n = _n(plants)
     copies = [nudged(case, plants, e) for e in eps]
     # every pass dispatched before any is collected, so the devices share them
-    started = [coarse_ev.pool_start(theta, plants, settings.chunk),
-               evaluator(case, param, fine, s0).pool_start(theta, plants, settings.chunk)]
+    # the two unnudged passes in one chunk of the set's own size (a multiple of 8), not padded to `chunk`:
+    # 80 plants padded to 250 made the quarter-step pass cost 3x what it computes
+    own = min(settings.chunk, 8 * math.ceil(n / 8))
+    started = [coarse_ev.pool_start(theta, plants, own), evaluator(case, param, fine, s0).pool_start(theta, plants, own)]
     if eps:  # every nudged copy of the plants in one batched pass, then one summary per nudge
         started.append(coarse_ev.pool_start(
             theta, {k: np.concatenate([c[k] for c in copies]) for k in copies[0]}, settings.chunk))
     a, b, *rest = [pool_finish(h) for h in started]
     sa, sb = summary(a), summary(b)
     rel = {k: abs(sa[k] - sb[k]) / max(abs(sb[k]), 1e-300) for k in STEP_METRICS}
-    floor = dict.fromkeys(STEP_METRICS, 0.0)
+    moved = []  # each nudge's relative change of each metric
     if eps:
         allv = rest[0]
         for j in range(len(eps)):
             sn = summary({k: v[j * n:(j + 1) * n] for k, v in allv.items()})
-            floor = {k: max(floor[k], abs(sn[k] - sa[k]) / max(abs(sa[k]), 1e-300)) for k in STEP_METRICS}
+            moved.append({k: abs(sn[k] - sa[k]) / max(abs(sa[k]), 1e-300) for k in STEP_METRICS})
+    floor = {k: max([m[k] for m in moved], default=0.0) for k in STEP_METRICS}
     allowed = {k: max(settings.dt_tol, floor[k]) for k in STEP_METRICS}
+    joint = joint_rank_test(rel, moved, settings.dt_tol)
     both = np.asarray(a["finite"], bool) & np.asarray(b["finite"], bool)
     with np.errstate(invalid="ignore", divide="ignore"):
         per = np.abs(a["ise"] - b["ise"]) / np.abs(b["ise"])
@@ -943,7 +948,31 @@ def step_check(case, param, config, settings: Settings, theta, plants: dict) -> 
             "counts_coarse": {k: sa[k] for k in ("violated", "breached", "nonfinite")},
             "counts_fine": {k: sb[k] for k in ("violated", "breached", "nonfinite")},
             "per_plant_ise_worst": float(np.max(per[both])) if both.any() else float("nan"),
-            "passed": bool(all(rel[k] <= allowed[k] for k in STEP_METRICS) and same)}
+            "per_metric_passed": bool(all(rel[k] <= allowed[k] for k in STEP_METRICS)),
+            "joint_statistic": joint[1], "joint_nudge_max": joint[2],
+            "passed": bool(joint[0] and same)}
+
+
+def joint_rank_test(step: dict, nudges: list, dt_tol: float) -> tuple:
+    """Does the step move the metrics more than invisible nudges do, over all metrics at once?
+
+    ``step``: each metric's relative change with the step; ``nudges``: the same per nudge. Every change
+    is first raised to ``dt_tol`` (what moves less than 1 % is fine, whoever moved it), then divided by
+    that metric's median over the step and the nudges, and each perturbation is scored by its largest
+    scaled change. The check fails only if the step's score is strictly the largest. If the step were
+    one more invisible perturbation, the k + 1 scores would be exchangeable, so it fails with
+    probability at most 1/(k + 1): 5 % with 19 nudges, **over all metrics together**.
+
+    The earlier rule tested each of the 4 metrics at 5 %, and so failed up to 1 − 0.95⁴ = 19 % of
+    sound results. Every result that rule passed passes this one too. Without nudges this is the
+    plain rule: every change ≤ ``dt_tol``. Returns (passed, the step's score, the nudges' largest)."""
+    keys = list(step)
+    if not nudges:
+        return all(step[k] <= dt_tol for k in keys), max(step.values()), float("nan")
+    rows = [step] + list(nudges)
+    capped = np.array([[max(r[k], dt_tol) for k in keys] for r in rows])
+    score = (capped / np.median(capped, axis=0)).max(axis=1)
+    return bool(score[0] <= score[1:].max()), float(score[0]), float(score[1:].max())
 
 
 def heldout(case, param, config, settings: Settings, thetas: dict, plants: dict, progress=None) -> dict:
@@ -1094,8 +1123,8 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
         counter.value_plants += round((5 + settings.nudges) * chk["n"] * step_of(config) / step_of(cfg))
         checks.append(chk)
         say(f"[tune] step check on {chk['n']} plants, dt = {step_of(cfg):g} s against {chk['dt_fine']:g} s: largest change "
-            f"{chk['worst']:.3g} ({'passed' if chk['passed'] else 'failed'}; limit max({settings.dt_tol:g}, chaos floor "
-            f"{max(chk['chaos_floor'].values()):.3g}), counts {chk['counts_coarse']} vs {chk['counts_fine']})")
+            f"{chk['worst']:.3g} ({'passed' if chk['passed'] else 'failed'}; joint rank score {chk['joint_statistic']:.3g} "
+            f"against the nudges' {chk['joint_nudge_max']:.3g}, counts {chk['counts_coarse']} vs {chk['counts_fine']})")
         if chk["passed"]:
             break
         cfg = at_step(cfg, step_of(cfg) / 4)

@@ -1,0 +1,71 @@
+"""The quarter-step check of a finished `phajax tune` run, computed again with the current rule.
+
+A run's ``history.json`` keeps each check's summary, not every nudge's changes. This script rebuilds
+the plants that the run checked and runs :func:`tuning.scenario.step_check` again at the tuned
+gains. Those plants are the final scenario set (the training plants and the pool plants it added)
+and the ``check_plants`` most active pool plants at those gains. It prints the per-metric rule next
+to the joint rank test (docs/scenario_tuning.md, "The step check and chaos"):
+
+    python -m experiments.step_recheck OUT_DIR [--set KEY=VALUE ...] [--out FILE]
+
+``--set`` repeats what the run was given (for example ``--set uncertainty.seed=2027``). The case is the
+default one, ``phajax/cases/paper_sim_uncertain.toml``, or ``--case``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from phajax import case as case_mod
+from phajax import uncertainty as unc
+from tuning import scenario as sc
+from tuning.config import plan as tuning_plan
+
+CASE = "phajax/cases/paper_sim_uncertain.toml"
+
+
+def recheck(out_dir: Path, sets=(), case_file: str = CASE) -> dict:
+    raw = case_mod.override(case_mod.read_case(case_file), list(sets))
+    loaded = case_mod.parse(raw)
+    plan = tuning_plan(raw.get("tuning"), loaded.controller, rig=False)
+    s = plan.settings
+    hist = json.loads((Path(out_dir) / "history.json").read_text())
+    spec = unc.parse(loaded.uncertainty, loaded.case)
+    theta = np.asarray(hist["theta"])
+    base = sc.plant_values(spec, sc.SET_OFFSET, np.arange(s.samples))
+    pool = sc.plant_values(spec, sc.POOL_OFFSET, np.arange(s.pool))
+    st = sc.State(theta0=hist["theta0"], theta=hist["theta"], added=hist["added"], found=hist["found"])
+    plants = sc._scenarios(base, pool, st)  # the final scenario set, as the run built it
+    ev = sc.evaluator(loaded.case, plan.param, loaded.config, s)
+    pm = ev.pool(theta, pool, s.chunk)
+    top = np.argsort(-pm["h"].max(axis=1), kind="stable")[: s.check_plants]
+    chk = sc.step_check(loaded.case, plan.param, loaded.config, s, theta, sc._cat(plants, sc._take(pool, top)))
+    return {"out_dir": str(out_dir), "set": list(sets), "n": chk["n"], "dt": chk["dt"], "dt_fine": chk["dt_fine"],
+            "rel_change": chk["rel_change"], "chaos_floor": chk["chaos_floor"],
+            "per_metric_passed": chk["per_metric_passed"], "joint_statistic": chk["joint_statistic"],
+            "joint_nudge_max": chk["joint_nudge_max"], "counts_same": chk["counts_coarse"] == chk["counts_fine"],
+            "passed": chk["passed"],
+            "recorded_first_check_passed": hist["step_checks"][0]["passed"]}
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("out_dir", type=Path)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--case", default=CASE)
+    ap.add_argument("--out", type=Path, default=None)
+    a = ap.parse_args(argv)
+    res = recheck(a.out_dir, a.set, a.case)
+    print(json.dumps(res, indent=1))
+    if a.out is not None:
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        a.out.write_text(json.dumps(res, indent=1))
+    return res
+
+
+if __name__ == "__main__":
+    main()
