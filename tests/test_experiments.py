@@ -307,3 +307,17 @@ def test_step_recheck_reproduces_the_check_a_tune_run_recorded(tmp_path):
     assert out["n"] == rec["n"] and out["rel_change"] == rec["rel_change"] and out["chaos_floor"] == rec["chaos_floor"]
     assert out["passed"] == rec["passed"] and out["joint_statistic"] == rec["joint_statistic"]
     assert json.loads((tmp_path / "r.json").read_text()) == json.loads(json.dumps(out))
+
+
+def test_rk4_amplification_is_what_one_rk4_step_does_to_an_oscillating_mode():
+    """The study's R(z) against phajax's own RK4 step on x' = [[a, −b], [b, a]] x (eigenvalues a ± ib):
+    one step scales |x| by |R((a + ib)·dt)|, not by |exp(λ·dt)|."""
+    from experiments.stiffness_along_run import rk4_amplification
+    from phajax.skeleton import rk4_step
+
+    for a, b, dt in ((45.0, 3368.0, 2.5e-4), (-200.0, 5000.0, 2.5e-4), (10.0, 100.0, 1e-3)):
+        A = np.array([[a, -b], [b, a]])
+        x1, _ = rk4_step(lambda t, x, r: (A @ x, None), 0.0, np.array([1.0, 0.0]), dt, (None, None, None))
+        assert np.linalg.norm(x1) == pytest.approx(abs(rk4_amplification(complex(a, b) * dt)), rel=1e-12)
+    z = complex(45.0, 3368.0) * 2.5e-4  # the seed-2028 mode of docs/scenario_tuning.md: RK4 grows it less
+    assert abs(rk4_amplification(z)) < abs(np.exp(z))
