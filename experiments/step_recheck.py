@@ -22,6 +22,7 @@ import numpy as np
 
 from phajax import case as case_mod
 from phajax import uncertainty as unc
+from phajax.io import json_safe, write_json
 from tuning import scenario as sc
 from tuning.config import plan as tuning_plan
 
@@ -60,10 +61,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args(argv)
     res = recheck(a.out_dir, a.set, a.case)
-    print(json.dumps(res, indent=1))
+    print(json.dumps(json_safe(res), indent=1))
     if a.out is not None:
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(json.dumps(res, indent=1))
+        write_json(a.out, res)  # atomic; a non-finite number becomes null
     return res
 
 

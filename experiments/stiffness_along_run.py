@@ -33,6 +33,7 @@ from jax.flatten_util import ravel_pytree
 
 import phajax
 from phajax import uncertainty as unc
+from phajax.io import json_safe, write_json
 from phajax.simulate import canonical, init, prepare, rhs, step
 
 CASE = "phajax/cases/paper_sim_uncertain.toml"
@@ -121,10 +122,9 @@ def main(argv=None) -> dict:
     a = ap.parse_args(argv)
     res = run(a.gains, a.n, a.T, a.seed, a.pool)
     brief = {k: {m: v for m, v in s.items() if not isinstance(v, list)} for k, s in res["sets"].items()}
-    print(json.dumps(brief, indent=1))
+    print(json.dumps(json_safe(brief), indent=1))
     if a.out is not None:
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(json.dumps(res, indent=1))
+        write_json(a.out, res)  # atomic; a non-finite number becomes null
     return res
 
 

@@ -289,7 +289,9 @@ def test_stiffness_along_run_starts_at_an_independent_eigenanalysis_of_the_initi
         smooth = float(sc.stiffest_mode(case)) * lc.config.dt
         assert s["lam_dt_initial"][i] <= smooth * (1 + 1e-9) <= s["lam_dt_initial"][i] * 1.02 + 1e-12
         assert s["lam_dt_along"][i] >= s["lam_dt_initial"][i]
-    assert json.loads((tmp_path / "s.json").read_text()) == json.loads(json.dumps(out))
+    from phajax.io import json_safe
+
+    assert json.loads((tmp_path / "s.json").read_text()) == json.loads(json.dumps(json_safe(out)))
 
 
 def test_step_recheck_reproduces_the_check_a_tune_run_recorded(tmp_path):
@@ -306,7 +308,9 @@ def test_step_recheck_reproduces_the_check_a_tune_run_recorded(tmp_path):
     out = step_recheck.main([str(tmp_path / "t"), "--case", str(case), "--out", str(tmp_path / "r.json")])
     assert out["n"] == rec["n"] and out["rel_change"] == rec["rel_change"] and out["chaos_floor"] == rec["chaos_floor"]
     assert out["passed"] == rec["passed"] and out["joint_statistic"] == rec["joint_statistic"]
-    assert json.loads((tmp_path / "r.json").read_text()) == json.loads(json.dumps(out))
+    from phajax.io import json_safe
+
+    assert json.loads((tmp_path / "r.json").read_text()) == json.loads(json.dumps(json_safe(out)))
 
 
 def test_rk4_amplification_is_what_one_rk4_step_does_to_an_oscillating_mode():

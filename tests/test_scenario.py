@@ -297,8 +297,11 @@ def test_the_short_experiment_writes_results(tmp_path):
 def test_the_jacobian_benchmark_runs_short_and_reports_its_ratios():
     from benchmarks import bench_scenario
 
-    out = bench_scenario.main(["--T", "0.1", "--sizes", "2", "--repeats", "1"])
+    out = bench_scenario.main(["--T", "0.1", "--sizes", "2", "--repeats", "1", "--layouts"])
     assert [r["plants"] for r in out["rows"]] == [2]
+    lay = out["rows"][0]["layouts"]
+    assert lay["today"]["identical_to_today"] and lay["tangent_axis_first"]["identical_to_today"]  # a transpose only
+    assert set(lay) == {"today", "tangent_axis_first", "primal_broadcast", "linearize"}
     for r in out["rows"]:
         assert r["ratio"] == pytest.approx(r["value_and_jacobian_s"] / r["value_s"])
         assert r["jacobian_over_value_7n"] == pytest.approx(r["value_and_jacobian_s"] / r["value_7n_s"])
