@@ -305,7 +305,9 @@ def test_step_recheck_reproduces_the_check_a_tune_run_recorded(tmp_path):
                     'maxiter = 2\nchunk = 8\nheldout = 0\ncheck_plants = 3\nrefine = 0\nnudges = 3\n')
     assert cli_main(["tune", str(case), "--out", str(tmp_path / "t"), "--quiet"]) == 0
     rec = json.loads((tmp_path / "t" / "history.json").read_text())["step_checks"][0]
-    out = step_recheck.main([str(tmp_path / "t"), "--case", str(case), "--out", str(tmp_path / "r.json")])
+    out = step_recheck.main([str(tmp_path / "t"), "--case", str(case), "--out", str(tmp_path / "r.json"), "--rounds"])
+    assert [r["round"] for r in out["rounds"]] == [0] and out["rounds"][0]["set_size"] == 2
+    assert out["rounds"][0]["max_rel_change"]["ise"] < 1e-3  # 0.2 s: nothing chaotic, RK4's own error
     assert out["n"] == rec["n"] and out["rel_change"] == rec["rel_change"] and out["chaos_floor"] == rec["chaos_floor"]
     assert out["passed"] == rec["passed"] and out["joint_statistic"] == rec["joint_statistic"]
     from phajax.io import json_safe
