@@ -44,7 +44,11 @@ def test_paper_simulation_short(tmp_path):
     for f in ("fig3_tracking.png", "fig4_errors.png", "fig5_spc_states.png", "fig6_dob.png", "fig7_input.png",
               "table.md", "table.json"):
         assert (tmp_path / f).stat().st_size > 0, f
-    _check_paper_sim_claims(json.loads((tmp_path / "table.json").read_text()), 1.0)
+    on_disk = json.loads((tmp_path / "table.json").read_text())
+    _check_paper_sim_claims(on_disk, 1.0)
+    from phajax.io import json_safe
+
+    assert on_disk == json.loads(json.dumps(json_safe(summary)))  # what main returns is what it wrote
 
 
 @pytest.mark.slow  # about a minute on 2 cores: the three 20 s runs of section 5.1
