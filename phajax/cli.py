@@ -539,12 +539,15 @@ def _print_heldout(res, s, loaded, say=print):
 
     for chk in res.step_checks:
         k = max(chk["rel_change"], key=lambda m: chk["rel_change"][m] / chk["allowed"][m])
-        joint = (f"; over all metrics the step's score {chk['joint_statistic']:.3g} against the nudges' largest "
-                 f"{chk['joint_nudge_max']:.3g}, a rank test at {1 / (chk['nudges'] + 1):.0%}") if chk["nudges"] else ""
+        if chk["nudges"]:
+            why = (f"judged over all metrics against {chk['nudges']} nudges of 1e-9 to each plant's mass, a rank test at "
+                   f"{1 / (chk['nudges'] + 1):.0%}: the step's score {chk['joint_statistic']:.3g} against the nudges' "
+                   f"largest {chk['joint_nudge_max']:.3g}; on this metric the nudges moved it by up to "
+                   f"{chk['chaos_floor'][k]:.2%}, changes under {s.dt_tol:.0%} count as none")
+        else:
+            why = f"limit {s.dt_tol:.0%}"
         say(f"step check (dt = {chk['dt']:g} s against {chk['dt_fine']:g} s, {chk['n']} plants): {k} moved "
-              f"{chk['rel_change'][k]:.2%}, {'passed' if chk['passed'] else 'failed'} (limit {s.dt_tol:.0%} or the "
-              f"chaos floor, the largest change from {chk['nudges']} nudges of 1e-9 to each plant's mass: "
-              f"{chk['chaos_floor'][k]:.2%}{joint})")
+              f"{chk['rel_change'][k]:.2%}, {'passed' if chk['passed'] else 'failed'} ({why})")
     from tuning.scenario import step_of
 
     chk = res.step_checks[-1]
