@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import tomllib
 from pathlib import Path
 
 import jax
@@ -32,6 +31,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 import phajax
+from phajax import case as case_mod
 from phajax import uncertainty as unc
 from phajax.io import json_safe, write_json
 from phajax.simulate import canonical, init, prepare, rhs, step
@@ -74,10 +74,10 @@ def along_run(case, config):
 
 
 def _gains(case, name: str):
+    """The gains of a gains file, read and validated as ``--gains`` reads them (or the case's own: ``paper``)."""
     if name == "paper":
         return case.gains
-    raw = tomllib.loads(Path(name).read_text())["controller"]
-    return type(case.gains)(**{k: float(raw[k]) for k in case.gains._fields})
+    return case_mod.parse(case_mod.with_gains(case_mod.read_case(CASE), case_mod.read_toml(name, "gains file"))).case.gains
 
 
 def run(gains_files: list, n: int = 32, T: float = 20.0, seed: int | None = None, pool=None) -> dict:
