@@ -90,11 +90,6 @@ class Config:
     grad: str = "fwd"  # the tuner's gradient: "fwd" (exact, forward mode) or "secant" (tuning.optimize)
     iterates: int = 4  # intermediate iterates of the naive run shown on the Pareto plot
     iterate_plants: int = 1000  # … evaluated on the first this many held-out plants
-    screen: int = 0  # the tuner's screening plants (tuning.optimize.Settings.screen); 0: off
-    promote: int = 2
-    promote_max: int = 16
-    promote_above: float = -1.0  # < 0: the objective's margin
-    breached: str = "constraint"  # the tuner's rule from a breached iterate (tuning.optimize.Settings.breached)
     ratios: str = ""  # "spc=21.2,rnc=12.6,bdc=14.7": fix the gradient/cost time ratios instead of measuring
     # them (they set each run's step count, hence its cosine schedule: fixing them makes a rerun repeat a run)
 
@@ -235,22 +230,20 @@ def _gains_dict(param, theta, pr) -> dict:
     return {k: float(v) for k, v in zip(g._fields, g)}
 
 
-def steps_for(budget, ratio, samples, val_samples, val_every, screen=0) -> int:
+def steps_for(budget, ratio, samples, val_samples, val_every) -> int:
     """The number of optimiser steps, which sets the cosine schedule's length: the steps that fit the
-    budget if a step cost one gradient and the validation (and screening) runs. This is the first
+    budget if a step cost one gradient and the validation runs. This is the first
     study's rule, kept so that its runs repeat step for step; since the tuner judges a candidate by
     its cost first, an accepted step costs one gradient and one cost, and the budget stop
     (``tuning.baselines.gradient``) may end a run a step or two early."""
-    per_step = ratio * samples + (val_samples + screen) / val_every
-    return max(1, int((budget - samples - val_samples - screen - ratio * samples) // per_step))
+    per_step = ratio * samples + val_samples / val_every
+    return max(1, int((budget - samples - val_samples - ratio * samples) // per_step))
 
 
 def _settings(cfg: Config, ratio: float) -> Settings:
-    return Settings(steps=steps_for(cfg.budget, ratio, cfg.samples, cfg.val_samples, cfg.val_every, cfg.screen),
+    return Settings(steps=steps_for(cfg.budget, ratio, cfg.samples, cfg.val_samples, cfg.val_every),
                     samples=cfg.samples, val_samples=cfg.val_samples, lr=cfg.lr, val_every=cfg.val_every,
-                    patience=10 ** 6, grad=cfg.grad, screen=cfg.screen, promote=cfg.promote,
-                    promote_max=cfg.promote_max, promote_above=cfg.promote_above,
-                    breached=cfg.breached)
+                    patience=10 ** 6, grad=cfg.grad)
 
 
 def first_reaching(history: list, target: float):

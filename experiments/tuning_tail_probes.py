@@ -79,14 +79,17 @@ def breach_probe(study: Path, cache: Path | None = None) -> dict:
 
 
 def tail_step(claim: Path, steps: int = 10, lr: float = 0.03) -> dict:
+    """The secant-step probe from the pick of a screening claim run (written before the Adam tuner's
+    screening was removed in issue 12): its ``config`` names the screening plants' count."""
     run = json.loads((claim / "claim.json").read_text())
     cfg = ts.Config(**{k: v for k, v in run["config"].items() if k in ts.Config.__dataclass_fields__})
+    n_screen = int(run["config"]["screen"])
     obj, p = cfg.objective(), Parameterisation("spc")
     lc_paper, lc = ts._loaded("spc", cfg), ts._loaded("spc", cfg, ts.naive_gains())
     pp = Problem(lc_paper, p, obj, cfg.samples, 0, "fwd")
     scale = pp.set_scale(p.from_gains(lc_paper.case.gains, pp.kb, pp.e1_0))
     g = run["heldout"][PICK]["gains"]
-    scr = Problem(lc, p, obj, cfg.screen, 2, "fwd")
+    scr = Problem(lc, p, obj, n_screen, 2, "fwd")
     scr.scale = scale
     th = p.from_gains(lc.case.gains._replace(**{k: jnp.asarray(v) for k, v in g.items()}), scr.kb, scr.e1_0)
 

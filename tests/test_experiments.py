@@ -130,11 +130,12 @@ def test_tuning_tail_probes_breach_runs_and_tail_step(tmp_path):
     assert rows[1]["barrier_clip"] == 1e-6 and spc.BARRIER_CLIP == rows[0]["barrier_clip"]  # restored
     assert all(r["first_breach_s"][0] == 0.0 and math.isinf(r["first_breach_s"][1]) for r in rows)
     # the secant step on a claim run's pick, at the smoke setting with a 4-plant screen
-    cfg = dataclasses.replace(ts.SMOKE, screen=4, T=0.1)
+    cfg = dataclasses.replace(ts.SMOKE, T=0.1)
     g = {k: float(v) for k, v in zip(ts._loaded("spc", cfg).case.gains._fields, ts._loaded("spc", cfg).case.gains)}
     claim = tmp_path / "claim"
     claim.mkdir()
-    (claim / "claim.json").write_text(json.dumps({"config": dataclasses.asdict(cfg), "heldout": {tp.PICK: {"gains": g}},
+    (claim / "claim.json").write_text(json.dumps({"config": {**dataclasses.asdict(cfg), "screen": 4},
+                                                  "heldout": {tp.PICK: {"gains": g}},
                                                   "run": {"tuner_history": []}}))
     out = tp.tail_step(claim, steps=1)
     assert isinstance(out["start"]["screen_breached"], int) and np.isfinite(out["secant_grad_norm"])

@@ -117,44 +117,6 @@ def test_tuner_lowers_the_cost_and_never_accepts_a_breach(tmp_path):
     assert not bool(jnp.any(m.barrier_breached)) and not bool(jnp.any(m.violated))
 
 
-BREACHED_START = {"sim": {"T": 0.2, "window": [0.0, 0.2]}, "controller": {"kind": "spc", "rho": 0.01},
-                  "uncertainty": {"seed": 5, "m": {"dist": "uniform", "low": 6.4, "high": 9.6},
-                                  "initial.v": {"dist": "uniform", "low": 0.0, "high": 0.02}}}  # plants 1, 3: s(0) > rho
-
-
-@pytest.mark.parametrize("grad", ["fwd", pytest.param("secant", marks=pytest.mark.slow)])  # secant: CI time
-def test_the_gradient_skips_breached_plants(grad):
-    lc, p = parse(BREACHED_START), Parameterisation("spc")
-    pr = PROBLEMS.get(lc, p, Objective(), 4, 0, grad)  # the stored Problem the carry test's tune() reuses
-    inside = Problem(lc, p, Objective(), 0, 0, grad, extra=((0, 0), (0, 2)))
-    th = p.from_gains(lc.case.gains, lc.case.kb, pr.e1_0)
-    pr.scale = inside.scale = pr.set_scale(th)
-    _, (_, m) = pr.cost(th)
-    b = np.asarray(m.barrier_breached)
-    assert b.tolist() == [False, True, False, True]
-    (v, _), g = pr.value_and_grad(th, ~b)
-    (v_all, _), g_all = pr.value_and_grad(th)
-    (_, _), g_in = inside.value_and_grad(th)
-    assert float(v) == float(v_all)  # the value still counts every plant
-    # mean over 4 plants, derivatives through plants 0 and 2 only: half the 2-plant mean's gradient
-    np.testing.assert_allclose(np.asarray(g), 0.5 * np.asarray(g_in), rtol=1e-10, atol=1e-300)
-    assert not np.allclose(np.asarray(g_all), np.asarray(g))
-
-
-def test_carry_from_a_breached_start_moves_and_never_adds_a_breaching_plant(tmp_path):
-    lc, p = parse(BREACHED_START), Parameterisation("spc")
-    s = Settings(steps=4, samples=4, val_samples=2, val_every=4, lr=0.1, breached="carry")
-    r = tune(lc, p, Objective(), s, tmp_path, problems=PROBLEMS)
-    h = [e for e in r["history"] if "cost" in e]
-    assert sum(e["accepted"] for e in h) >= 3
-    pr = r["train"]
-    start = np.asarray(pr.cost(r["theta0"])[1][1].barrier_breached)
-    for th in [p.from_gains(lc.case.gains._replace(**e["gains"]), lc.case.kb, pr.e1_0) for e in h] + [r["theta"]]:
-        _, (_, m) = pr.cost(th)
-        now = np.asarray(m.barrier_breached | m.violated | ~m.finite)
-        assert not np.any(now & ~start)
-
-
 def test_a_step_whose_every_candidate_breaches_ends_the_run(tmp_path):
     lc = parse({**SHORT, "controller": {"kind": "spc"}})
     s = Settings(steps=5, samples=2, val_samples=2, val_every=5, lr=30.0, max_halvings=1)  # steps of e^30, e^15
@@ -169,61 +131,6 @@ def test_a_step_whose_every_candidate_breaches_ends_the_run(tmp_path):
     assert count.n[(0, "vg")] == 1 and count.n[(0, "cost")] == 2  # the rejected candidates cost no gradient
     assert (0, "scale") not in count.n
     assert "val_cost" in last and r["best_step"] == 0  # the last iterate (the start) is validated
-
-
-@pytest.mark.slow  # kept out of CI for the suite's time (docs: run with --runslow)
-def test_screening_promotes_risky_plants_and_resumes_the_same(tmp_path):
-    base = {**SHORT, "sim": {"T": 0.1, "window": [0.0, 0.1]}, "controller": {"kind": "spc"}}
-    lc = parse(base)
-    obj = Objective(margin=0.02)  # so that every screening plant counts as near the bounds
-    s = Settings(steps=3, samples=2, val_samples=2, val_every=1, lr=0.1, screen=6, promote=1, promote_max=1)
-    p = Parameterisation("spc")
-    full = tune(lc, p, obj, s, tmp_path / "a", problems=PROBLEMS)
-    promoted = [tuple(pi) for e in full["history"] for pi in e.get("promoted", [])]
-    assert len(promoted) == 1 and promoted[0][0] == 2  # promote_max caps it
-    assert full["train"].members == ((0, 0), (0, 1), *promoted)
-    # a promoted plant is the screening batch's own plant (same seed + 2, same index)
-    scr = full["screen"]
-    for o, i in promoted:
-        j = full["train"].members.index((o, i))
-        np.testing.assert_array_equal(np.asarray(full["train"].batch.plant.m)[j], np.asarray(scr.batch.plant.m)[i])
-    # every accepted iterate after a promotion is feasible on the grown batch
-    _, (_, m) = full["train"].cost(full["theta"])
-    assert not bool(jnp.any(m.barrier_breached)) and not bool(jnp.any(m.violated))
-
-    def killer(step, *a):
-        if step == 2:
-            raise KeyboardInterrupt
-
-    with pytest.raises(KeyboardInterrupt):
-        tune(lc, p, obj, s, tmp_path / "b", progress=killer, problems=PROBLEMS)
-    resumed = tune(lc, p, obj, s, tmp_path / "b", resume=True, problems=PROBLEMS)
-    assert resumed["train"].members == full["train"].members
-    np.testing.assert_array_equal(np.asarray(full["best_theta"]), np.asarray(resumed["best_theta"]))
-    assert [e.get("cost") for e in full["history"]] == [e.get("cost") for e in resumed["history"]]
-
-
-@pytest.mark.slow  # kept out of CI for the suite's time (docs: run with --runslow)
-def test_the_screening_safeguard_reverts_an_iterate_that_breaches_more_screening_plants(tmp_path):
-    # one training plant, soft-oil screening plants and large steps: step 4 passes the training
-    # plant but breaches 6 of the 8 screening plants (found by a search over lr; deterministic)
-    lc = parse({"sim": {"T": 0.1, "window": [0.0, 0.1]}, "controller": {"kind": "spc"}, "initial": {"v": 0.003},
-                "uncertainty": {"seed": 5, "m": {"dist": "uniform", "low": 6.4, "high": 9.6},
-                                "beta_e": {"dist": "uniform", "low": 0.3e9, "high": 1.3e9}}})
-    s = Settings(steps=6, samples=1, val_samples=2, val_every=1, lr=1.0, screen=8, promote=1, promote_max=1)
-    r = tune(lc, Parameterisation("spc"), Objective(), s, tmp_path, problems=PROBLEMS)
-    h = r["history"]
-    rev = [e for e in h if "reverted_to" in e]
-    assert rev, "the case no longer exercises the safeguard"
-    first = rev[0]
-    anchor = next(e for e in h if e["step"] == first["reverted_to"])
-    nxt = next(e for e in h if e["step"] == first["step"] + 1)
-    assert first["screen_breached"] > anchor["screen_breached"]
-    assert nxt["gains"] == next(e for e in h if e["step"] == anchor["step"] + 1)["gains"]  # back to the anchor's θ
-    assert [e["step_scale"] for e in rev] == [0.5 ** (k + 1) for k in range(len(rev))]
-    kept = [e["screen_breached"] for e in h if "screen_breached" in e and "reverted_to" not in e]
-    assert kept == sorted(kept, reverse=True)  # never more screening breaches than the last kept iterate
-    assert r["best_step"] not in {e["step"] for e in rev}
 
 
 def test_resume_after_a_kill_ends_in_the_same_gains(tmp_path, monkeypatch):
@@ -249,9 +156,7 @@ def test_resume_after_a_kill_ends_in_the_same_gains(tmp_path, monkeypatch):
     ({"ise": -1.0}, "tuning.ise"),
     ({"wobble": 1.0}, "tuning.wobble"),
     ({"steps": 0}, "tuning.steps"),
-    ({"screen": -1}, "tuning.screen"),
-    ({"promote": 0}, "tuning.promote"),
-    ({"breached": "ignore"}, "tuning.breached"),
+    ({"max_halvings": -1}, "tuning.max_halvings"),
     ({"aggregate": "median"}, "tuning.aggregate"),
     ({"ise": 0.0, "smooth_max": 0.0}, "tuning"),
     ({"bounds": {"k9": [1, 2]}}, "tuning.bounds.k9"),
@@ -467,6 +372,10 @@ def test_the_scenario_method_runs_on_a_rig_case_cost_only(tmp_path):
     assert len({tuple(k) for k in keys}) == 4
 
 
-def test_a_nan_promote_above_is_refused():
-    with pytest.raises(CaseError, match="tuning.promote_above"):
-        tcfg.plan({"method": "adam", "promote_above": float("nan")}, "spc")
+@pytest.mark.parametrize("key, value", [("screen", 1000), ("promote", 2), ("promote_max", 16), ("promote_above", 0.8),
+                                        ("breached", "carry")])
+def test_the_adam_tuners_removed_acceptance_rules_are_unknown_keys(key, value):
+    """Screening with promotion, its safeguard and ``carry`` were removed in issue 12 (docs/tuning_study.md):
+    a case that still sets one is told so by name, not silently run without it."""
+    with pytest.raises(CaseError, match=f"tuning.{key}: unknown key"):
+        tcfg.plan({"method": "adam", key: value}, "spc")

@@ -22,13 +22,7 @@ which the scenario tuner does not run yet). The keys of ``method = "adam"``:
     grad = "fwd"         # "fwd" (forward mode, default: faster here), "rev" (checkpointed reverse) or
                          # "secant" (central differences, step secant_h in log gain: the virtual rig)
     secant_h = 0.03
-    screen = 0           # screening plants (seed + 2) checked at each validation; 0: off
-    promote = 2          # of them, the riskiest that do not breach join the training batch (per validation)
-    promote_max = 16     # promoted plants in all
-    promote_above = 0.8  # the risk max(||e1/kb||_p, ||s/rho||_p) a promoted plant has reached (default: margin)
     max_halvings = 5     # candidate step halvings before a step is rejected (a rejected step ends the run)
-    breached = "constraint"  # from a breached iterate: accept what lowers the constraint, or "carry":
-                         # what adds no breaching plant (exploded gradients of breached plants left out)
     bounds = { k1 = [1e3, 1e7] }   # optional box bounds per gain
 """
 
@@ -47,8 +41,7 @@ from .parameterisation import Parameterisation
 METHODS = ("scenario", "adam")
 
 KEYS = set(TERMS) | {"margin", "aggregate", "alpha", "steps", "samples", "val_samples", "lr", "grad", "bounds",
-                     "val_every", "patience", "secant_h",
-                     "screen", "promote", "promote_max", "promote_above", "max_halvings", "breached"}
+                     "val_every", "patience", "secant_h", "max_halvings"}
 
 
 RIG_GRAD = "secant"  # on a [rig] case unless [tuning] grad says otherwise; fwd tunes to the same gains there but costs 1.55x per step (docs/tuning.md)
@@ -114,8 +107,7 @@ def parse(raw: dict | None, controller: str, *, steps=None, samples=None, rig: b
     obj = Objective(**({"weights": {**{"ise": 1.0, "smooth_max": 0.5, "constraint": 10.0}, **weights}}
                        if weights else {}), **kw)
     sk = {k: raw[k] for k in ("steps", "samples", "val_samples", "lr", "grad", "val_every", "patience", "secant_h",
-                              "screen", "promote", "promote_max", "promote_above", "max_halvings", "breached")
-          if k in raw}
+                              "max_halvings") if k in raw}
     if steps is not None:
         sk["steps"] = steps
     if samples is not None:
