@@ -518,6 +518,7 @@ def _tune_scenario(args, loaded, raw, plan, out: Path) -> int:
                                        "settings": {k: getattr(s, k) for k in sorted(s.keys())},
                                        "rounds": st.rounds, "solves": st.log, "work": st.counter.as_dict(),
                                        "step_checks": res.step_checks, "eval_dt": res.eval_dt,
+                                       "train_dt": res.train_dt, "refinements": st.refinements,
                                        "set_size": res.set_size, "theta0": res.theta0.tolist(),
                                        "theta": res.theta.tolist(), "found": st.found, "added": st.added})
     write_json(out / "heldout.json", {"seed_offset": scenario.HELDOUT_OFFSET, "dt": res.eval_dt,
@@ -552,10 +553,15 @@ def _print_heldout(res, s, loaded, say=print):
 
     chk = res.step_checks[-1]
     dt0 = step_of(loaded.rig if loaded.rig is not None else loaded.config)
+    for r in res.state.refinements:
+        say(f"note: round {r['round']}'s result left its constraints at dt = {r['dt_fine']:g} s (largest h "
+            f"{max(r['hmax_by'].values()):.3g} against {r['limit']:.3g}: the integrator's doing at dt = {r['dt']:g} s), "
+            f"so the run was solved from that round on at dt = {r['dt_fine']:g} s")
     if res.eval_dt != dt0:
         where = "where they have converged" if chk["passed"] else "the finest step checked, and they have NOT converged there"
-        say(f"note: the numbers below are at dt = {res.eval_dt:g} s, {where}; at the case's "
-              f"dt = {dt0:g} s they move by more than {s.dt_tol:.0%}")
+        why = ("the step the last rounds were solved at" if res.eval_dt == res.train_dt
+               else f"at dt = {res.train_dt:g} s they move by more than {s.dt_tol:.0%}")
+        say(f"note: the numbers below are at dt = {res.eval_dt:g} s, {where}; {why}")
     h = res.heldout
     if not h:
         return
@@ -622,7 +628,7 @@ def _tune_adam(args, loaded, plan, out: Path) -> int:
                                        "stopped": res["stopped"], "history": res["history"]})
     if res["stopped"] == "stuck":
         _say(args, f"stopped at step {res['last_step']}: every candidate step breached a training plant "
-              f"(or the screening safeguard ran out of halvings); the result is the best validated iterate, "
+              f"at every halving; the result is the best validated iterate, "
               f"step {res['best_step']}")
     elif res["stopped"] == "patience":
         _say(args, f"stopped early at step {res['last_step']}: no better validated iterate for "

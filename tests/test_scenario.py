@@ -197,6 +197,35 @@ def test_resume_after_a_round_ends_in_the_same_gains(setup, tmp_path):
         sc.tune(lc.case, PARAM, CFG, spec, theta0, settings=s, checkpoint=ck, resume=True, meta={"m": 2}, log=None)
 
 
+def test_a_round_whose_result_leaves_a_constraint_at_a_quarter_step_is_solved_again_at_that_step(setup):
+    """The step follows the candidate (issue 12): u_max is put between the paper gains' peak drive at dt
+    and at dt/4, so the start is feasible at the run's step and past u_max / (1 - margin) at a quarter
+    of it; the round check must refine the training step once, redo round 0 there, and the final check
+    must start from the refined step. With ``refine = 0`` nothing is checked or refined."""
+    lc, spec, ev, theta0, plants = setup
+    base = dict(stiffness=0.0, samples=2, pool=8, rounds=1, maxiter=1, step_box=1e-9, chunk=8, heldout=0,
+                check_plants=0, nudges=0)
+    probe = sc.Settings(**base, u_max=1e6)
+    set_plants = sc.plant_values(spec, sc.SET_OFFSET, [0, 1])
+    u_dt = sc.evaluator(lc.case, PARAM, CFG, probe).values(theta0, set_plants)["max_abs_u"].max()
+    u_fine = sc.evaluator(lc.case, PARAM, sc.at_step(CFG, CFG.dt / 4), probe).values(theta0, set_plants)["max_abs_u"].max()
+    assert u_fine > u_dt * (1 + 1e-9), (u_dt, u_fine)  # RK4's error at 0.25 ms moves the peak drive
+    margin = 0.25 * (u_fine / u_dt - 1)  # u_fine / (1 - margin) lies beyond...
+    u_max = float(u_dt * (1 + 2 * margin))  # ...this bound, which u_dt keeps
+    s = sc.Settings(**base, u_max=u_max, margin=float(margin), refine=1)
+    assert sc.round_check(lc.case, PARAM, CFG, s, theta0, set_plants)["passed"] is False
+    res = sc.tune(lc.case, PARAM, CFG, spec, theta0, settings=s, log=None)
+    (ref,) = res.state.refinements
+    assert ref["round"] == 0 and ref["dt_fine"] == CFG.dt / 4 and ref["hmax_by"]["effort"] > ref["limit"]
+    assert res.train_dt == CFG.dt / 4 and res.state.rounds[0]["dt"] == CFG.dt / 4
+    assert len(res.state.rounds) == 1 and res.step_checks[0]["dt"] == CFG.dt / 4
+    assert res.state.counter.weight == 4
+    plain = sc.tune(lc.case, PARAM, CFG, spec, theta0, settings=dataclasses.replace(s, refine=0), log=None)
+    assert plain.state.refinements == [] and plain.train_dt == CFG.dt and plain.state.rounds[0]["round_check"] is None
+    # the paper's gains on their own case: the round check passes at the default margin
+    assert sc.round_check(lc.case, PARAM, CFG, sc.Settings(), theta0, set_plants)["passed"]
+
+
 def test_step_check_passes_at_the_paper_gains_on_a_short_run(setup):
     lc, spec, ev, theta0, plants = setup
     chk = sc.step_check(lc.case, PARAM, CFG, sc.Settings(), theta0, plants)

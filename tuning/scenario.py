@@ -134,7 +134,7 @@ class Settings:
     chunk: int = 250  # plants per vmapped call on the pool and held-out sets
     dt_tol: float = 0.01  # the quarter-step check: largest allowed relative change of a reported metric
     check_plants: int = 64  # most active pool plants re-simulated at a quarter step (besides S)
-    refine: int = 1  # where the check fails, check again a quarter step finer (at most this many times)
+    refine: int = 1  # quarter-step refinements of the run's step, at most: by a round check or the final check
     nudges: int = 19  # the step check's chaos floor: invisible mass nudges (19: a joint rank test at 5 %; 0: none)
     ascent: int = 0  # worst-plant search: the most active pool plants ascended by gradient per round (0: off)
     ascent_steps: int = 4  # normalised gradient steps on the plant parameters (in the box's unit coordinates)
@@ -509,6 +509,7 @@ class Counter:
     value_calls: int = 0
     jac_calls: int = 0
     jac_ratio: float = float("nan")
+    weight: int = 1  # plant-runs at the case's step per plant-run at the training step (4 per refinement)
 
     def sim_equivalents(self) -> float:
         r = self.jac_ratio if math.isfinite(self.jac_ratio) else 7.0
@@ -533,6 +534,8 @@ class State:
     counter: Counter = field(default_factory=Counter)
     log: list = field(default_factory=list)  # one entry per phase solve
     rounds: list = field(default_factory=list)  # one entry per cutting-plane round
+    dt: float = 0.0  # the training step (0: the case's); a quarter of it after each refinement
+    refinements: list = field(default_factory=list)  # the round checks that refined it
 
     def save(self, path: Path, meta: dict):
         d = dataclasses.asdict(self)
@@ -573,7 +576,7 @@ class SetProblem:
             return self._j[k][0]
         if k not in self._v:
             self._v[k] = self.ev.values(theta, self.plants)
-            self.count.value_plants += self.n
+            self.count.value_plants += self.n * self.count.weight
             self.count.value_calls += 1
         return self._v[k]
 
@@ -582,7 +585,7 @@ class SetProblem:
         if k not in self._j and self.s.jacobian == "fd":
             v, j = self.ev.jacobian_fd(theta, self.plants, self.s.fd_step)
             self._j[k] = (v, j)
-            self.count.value_plants += self.n * (len(theta) + 1)
+            self.count.value_plants += self.n * (len(theta) + 1) * self.count.weight
             self.count.value_calls += 1
         if k not in self._j:
             v, j = self.ev.jacobian(theta, self.plants)
@@ -590,7 +593,7 @@ class SetProblem:
             bad = sum(int(np.sum(~np.isfinite(x))) for x in j.values())
             self.nonfinite_tangents += bad
             self._j[k] = (v, {name: np.where(np.isfinite(x), x, 0.0) for name, x in j.items()})
-            self.count.jac_plants += self.n
+            self.count.jac_plants += self.n * self.count.weight
             self.count.jac_calls += 1
         return self._j[k]
 
@@ -626,7 +629,7 @@ class SetProblem:
         member's constraints (with ``slack``, default the setting's), F its measure."""
         thetas = np.asarray(thetas, dtype=float)
         v = self.ev.values_many(thetas, self.plants)
-        self.count.value_plants += self.n * len(thetas)
+        self.count.value_plants += self.n * len(thetas) * self.count.weight
         self.count.value_calls += 1
         viol = violation(v["h"].reshape(len(thetas), -1), self.s.slack if slack is None else slack)
         f = np.array([measure_value(row[: self.n_obj], self.s) for row in v["logise"]])
@@ -775,7 +778,7 @@ def solve_round(prob: SetProblem, theta, lower, upper, settings: Settings, log: 
 def cut(ev: Evaluator, theta, pool: dict, in_set: np.ndarray, settings: Settings, counter: Counter):
     """The pool's values at θ and the pool plants to add to S: the ``add`` most violating ones not in S."""
     pm = ev.pool(theta, pool, settings.chunk)
-    counter.value_plants += _n(pool)
+    counter.value_plants += _n(pool) * counter.weight
     counter.value_calls += math.ceil(_n(pool) / settings.chunk)
     hmax = pm["h"].max(axis=1)
     order = np.argsort(-hmax, kind="stable")
@@ -829,7 +832,7 @@ def worst_plants(ev: Evaluator, theta, starts: dict, spec: unc.Spec, steps: int,
     best_u, best_h = u.copy(), np.full(n, -np.inf)
     for _ in range(steps + 1):
         hv, g = fn(jnp.asarray(theta), jnp.asarray(u), {k: jnp.asarray(v) for k, v in rest.items()}, noise)
-        counter.jac_plants += n
+        counter.jac_plants += n * counter.weight
         counter.jac_calls += 1
         hv, g = np.asarray(hv), np.asarray(g)
         better = hv > best_h
@@ -953,6 +956,27 @@ def step_check(case, param, config, settings: Settings, theta, plants: dict) -> 
             "passed": bool(joint[0] and same)}
 
 
+def round_check(case, param, config, settings: Settings, theta, plants: dict) -> dict:
+    """Does a round's result keep its constraints where the integrator has converged? Its constraints on
+    the scenario set at a quarter of the training step: every plant finite, and every constraint but
+    the stiffness (a property of the gains and the step, not of the run) at most ``-ln(1 - margin)``, i.e.
+    within kb, ρ and u_max / (1 - margin) themselves. The margin is what the run keeps for what it does
+    not see: the loop's chaos moves a plant's peaks by several % with any change, so the finer step is
+    held to the bounds, not to the margin. What it catches is the optimiser using the integrator: on
+    seed 2028 of the default run, RK4 at the case's step damped a growing 536 Hz mode of the loop, and
+    the last round's result needed 89 V at a quarter step where it needed 3.7 V at the case's
+    (docs/scenario_tuning.md, "The default run on other seeds")."""
+    fine = at_step(config, step_of(config) / 4)
+    ev = evaluator(case, param, fine, dataclasses.replace(settings, stiffness=0.0))
+    v = ev.values(theta, plants)
+    limit = -math.log1p(-settings.margin)
+    hmax = v["h"].max(axis=0)
+    return {"dt": step_of(config), "dt_fine": step_of(fine), "n": _n(plants), "limit": limit,
+            "hmax_by": dict(zip(ev.constraint_names, hmax.tolist())), "nonfinite": int(np.sum(~v["finite"])),
+            "max_abs_u": float(np.max(v["max_abs_u"])),
+            "passed": bool(np.all(v["finite"]) and float(hmax.max()) <= limit)}
+
+
 def joint_rank_test(step: dict, nudges: list, dt_tol: float) -> tuple:
     """Does the step move the metrics more than invisible nudges do, over all metrics at once?
 
@@ -991,12 +1015,13 @@ class Result:
     theta0: np.ndarray
     gains: dict
     state: State
-    step_checks: list  # the quarter-step checks, from the case's step down to the first that passed
+    step_checks: list  # the quarter-step checks, from the training step down to the first that passed
     heldout: dict
     eval_dt: float  # the step of the reported (held-out) numbers: the case's, or finer where it did not converge
     set_size: int
     wall_s: float
     scenario_bound: dict | None = None  # Campi–Garatti compression bound, where the run allows it
+    train_dt: float = 0.0  # the step the last round solved at: the case's, or finer where a round check refined it
 
 
 def bound_for(st: State, n_set: int, pool: int, settings: Settings) -> dict | None:
@@ -1050,7 +1075,9 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
     rig = config if isinstance(config, RigSetup) else None
     base = plant_values(spec, SET_OFFSET, np.arange(n_set), rig)
     pool = plant_values(spec, POOL_OFFSET, np.arange(settings.pool), rig) if n_set > 1 else None
-    ev = evaluator(case, param, config, settings)
+    st.dt = st.dt or step_of(config)
+    run_cfg = config if st.dt == step_of(config) else at_step(config, st.dt)  # the training step
+    ev = evaluator(case, param, run_cfg, settings)
     counter = st.counter
     total = settings.rounds + 2
     if not math.isfinite(counter.jac_ratio) and settings.jacobian == "fd":
@@ -1066,10 +1093,28 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
         theta = restore_finite(prob, np.asarray(st.theta), [np.asarray(a) for a in st.anchors], st.log)
         st.anchors.append(theta.tolist())
         theta = solve_round(prob, theta, lower, upper, settings, st.log, seed=st.round)
+        # the step follows the candidate: a result that leaves its constraints at a quarter step is the
+        # integrator's, so the round is solved again, from its start, at that step (at most `refine` times)
+        rc = None
+        if len(st.refinements) < settings.refine:
+            rc = round_check(case, param, run_cfg, settings, theta, plants)
+            counter.value_plants += 4 * prob.n * counter.weight
+        if rc is not None and not rc["passed"]:
+            st.refinements.append({"round": st.round, **rc})
+            st.dt, counter.weight = rc["dt_fine"], 4 * counter.weight
+            run_cfg = at_step(config, st.dt)
+            ev = evaluator(case, param, run_cfg, settings)
+            st.anchors.pop()  # the round starts again from where it started
+            say(f"[tune] round {st.round}: at dt = {rc['dt_fine']:g} s its result leaves its constraints "
+                f"(largest h {max(rc['hmax_by'].values()):.3g} > {rc['limit']:.3g}, {rc['nonfinite']} non-finite); "
+                f"solving it again at that step")
+            if checkpoint is not None:
+                st.save(checkpoint, meta)
+            continue
         hs = prob.vals(theta)["h"]
         row = {"round": st.round, "set_size": prob.n, "set_hmax": prob.hmax(theta), "set_f": prob.f(theta),
                "set_hmax_by": dict(zip(ev.constraint_names, hs.max(axis=0).tolist())),
-               "nonfinite_tangents": prob.nonfinite_tangents}
+               "nonfinite_tangents": prob.nonfinite_tangents, "dt": st.dt, "round_check": rc}
         if pool is not None:
             in_set = np.zeros(settings.pool, bool)
             in_set[st.added] = True
@@ -1114,11 +1159,11 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
             pm = last_pool[1]  # computed by the last round's cut at this θ
         else:  # resumed after the last round: not in memory
             pm = ev.pool(theta, pool, settings.chunk)
-            counter.value_plants += settings.pool
+            counter.value_plants += settings.pool * counter.weight
         top = np.argsort(-pm["h"].max(axis=1), kind="stable")[: settings.check_plants]
         chk_plants = _cat(plants, _take(pool, top))
-    checks, cfg = [], config
-    for _ in range(1 + settings.refine):  # the reported numbers are taken where they have converged
+    checks, cfg = [], run_cfg
+    for _ in range(1 + settings.refine - len(st.refinements)):  # the reported numbers are taken where they have converged
         chk = step_check(case, param, cfg, settings, theta, chk_plants)
         counter.value_plants += round((5 + settings.nudges) * chk["n"] * step_of(config) / step_of(cfg))
         checks.append(chk)
@@ -1139,4 +1184,5 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
     if progress:
         progress(total, total, "held-out check")
     return Result(theta, theta0, gains_dict(param, theta, ev), st, checks, held, step_of(eval_cfg), _n(plants),
-                  time.time() - t_start, bound_for(st, n_set, settings.pool if pool is not None else 0, settings))
+                  time.time() - t_start, bound_for(st, n_set, settings.pool if pool is not None else 0, settings),
+                  train_dt=st.dt)
