@@ -220,6 +220,12 @@ def test_a_round_whose_result_leaves_a_constraint_at_a_quarter_step_is_solved_ag
     assert res.train_dt == CFG.dt / 4 and res.state.rounds[0]["dt"] == CFG.dt / 4
     assert len(res.state.rounds) == 1 and res.step_checks[0]["dt"] == CFG.dt / 4
     assert res.state.counter.weight == 4
+    # the refined run's stiffness still holds the gains to the case's step, where they will be used
+    ev_run = sc.evaluator(lc.case, PARAM, sc.at_step(CFG, CFG.dt / 4), dataclasses.replace(s, stiffness=2.0),
+                          stiffness_dt=CFG.dt)
+    ev_case = sc.evaluator(lc.case, PARAM, CFG, dataclasses.replace(s, stiffness=2.0))
+    lam = [e.values(theta0, set_plants)["lam_dt"] for e in (ev_run, ev_case)]
+    np.testing.assert_allclose(lam[0], lam[1], rtol=1e-12)
     plain = sc.tune(lc.case, PARAM, CFG, spec, theta0, settings=dataclasses.replace(s, refine=0), log=None)
     assert plain.state.refinements == [] and plain.train_dt == CFG.dt and plain.state.rounds[0]["round_check"] is None
     # the paper's gains on their own case: the round check passes at the default margin

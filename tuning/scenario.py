@@ -232,10 +232,13 @@ class Evaluator:
     Batches are padded to a multiple of ``pad`` so that a growing set compiles rarely.
     """
 
-    def __init__(self, case, param: Parameterisation, config, settings: Settings, pad: int = 8, devices=None):
+    def __init__(self, case, param: Parameterisation, config, settings: Settings, pad: int = 8, devices=None,
+                 stiffness_dt: float | None = None):
         """``config``: a :class:`~phajax.simulate.SimConfig` (the simulation at its step) or a
         :class:`~phajax.rig.case.RigSetup` (the virtual rig: each plant needs its ``_key``).
-        ``devices``: where the batches run (default :func:`compute_devices`: every local CPU device)."""
+        ``devices``: where the batches run (default :func:`compute_devices`: every local CPU device).
+        ``stiffness_dt``: the step the stiffness constraint holds the gains to (default ``config``'s):
+        the case's own step when the training step has been refined, since the gains are used there."""
         self.case, self.param, self.config, self.s, self.pad = case, param, config, settings, pad
         self.devices = tuple(devices) if devices is not None else compute_devices()
         self.rig = isinstance(config, RigSetup)
@@ -243,7 +246,7 @@ class Evaluator:
         self.e1_0 = case.x0.x1 - case.reference(jnp.asarray(0.0)).yd
         sim = metrics_fn(SimConfig(), config) if self.rig else metrics_fn(config)
         lim = 1.0 - settings.margin
-        kappa, dt = settings.stiffness, step_of(config)
+        kappa, dt = settings.stiffness, stiffness_dt or step_of(config)
         observer = config.config.observer if self.rig else config.observer
         if self.rig and kappa > 0:
             raise CaseError(f"tuning.stiffness = {kappa!r}: the rig's controller is sampled at rig.Ts, so the "
@@ -458,13 +461,14 @@ def _next_device(devices: tuple):
 _EVALUATORS: dict = {}
 
 
-def evaluator(case, param: Parameterisation, config, settings: Settings) -> Evaluator:
+def evaluator(case, param: Parameterisation, config, settings: Settings, stiffness_dt: float | None = None) -> Evaluator:
     """A shared :class:`Evaluator` per (case, parameterisation, step, settings that shape it): compiled once."""
-    shape = (settings.margin, settings.constraint, settings.stiffness, settings.u_max)
+    stiffness_dt = stiffness_dt or step_of(config)
+    shape = (settings.margin, settings.constraint, settings.stiffness, settings.u_max, stiffness_dt)
     run = (id(config.params), config.config, config.seed) if isinstance(config, RigSetup) else config
     key = (id(case), param.controller, repr(sorted(param.bounds.items())), run, shape)
     if key not in _EVALUATORS:
-        _EVALUATORS[key] = Evaluator(case, param, config, settings)
+        _EVALUATORS[key] = Evaluator(case, param, config, settings, stiffness_dt=stiffness_dt)
     return _EVALUATORS[key]
 
 
@@ -999,9 +1003,11 @@ def joint_rank_test(step: dict, nudges: list, dt_tol: float) -> tuple:
     return bool(score[0] <= score[1:].max()), float(score[0]), float(score[1:].max())
 
 
-def heldout(case, param, config, settings: Settings, thetas: dict, plants: dict, progress=None) -> dict:
-    """:func:`summary` of each named θ on an independent sample (cost only)."""
-    ev = evaluator(case, param, config, settings)
+def heldout(case, param, config, settings: Settings, thetas: dict, plants: dict, progress=None,
+            stiffness_dt: float | None = None) -> dict:
+    """:func:`summary` of each named θ on an independent sample (cost only); ``stiffness_dt`` as in
+    :class:`Evaluator`."""
+    ev = evaluator(case, param, config, settings, stiffness_dt)
     started = {name: ev.pool_start(th, plants, settings.chunk) for name, th in thetas.items()}  # the devices share them
     return {name: summary(pool_finish(h, progress)) for name, h in started.items()}
 
@@ -1077,7 +1083,7 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
     pool = plant_values(spec, POOL_OFFSET, np.arange(settings.pool), rig) if n_set > 1 else None
     st.dt = st.dt or step_of(config)
     run_cfg = config if st.dt == step_of(config) else at_step(config, st.dt)  # the training step
-    ev = evaluator(case, param, run_cfg, settings)
+    ev = evaluator(case, param, run_cfg, settings, stiffness_dt=step_of(config))  # the gains keep the case's step
     counter = st.counter
     total = settings.rounds + 2
     if not math.isfinite(counter.jac_ratio) and settings.jacobian == "fd":
@@ -1103,7 +1109,7 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
             st.refinements.append({"round": st.round, **rc})
             st.dt, counter.weight = rc["dt_fine"], 4 * counter.weight
             run_cfg = at_step(config, st.dt)
-            ev = evaluator(case, param, run_cfg, settings)
+            ev = evaluator(case, param, run_cfg, settings, stiffness_dt=step_of(config))
             st.anchors.pop()  # the round starts again from where it started
             say(f"[tune] round {st.round}: at dt = {rc['dt_fine']:g} s its result leaves its constraints "
                 f"(largest h {max(rc['hmax_by'].values()):.3g} > {rc['limit']:.3g}, {rc['nonfinite']} non-finite); "
@@ -1179,7 +1185,8 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
     eval_cfg = at_step(config, checks[-1]["dt"])
     if settings.heldout and n_set > 1:
         hp = plant_values(spec, HELDOUT_OFFSET, np.arange(settings.heldout), rig)
-        held = heldout(case, param, eval_cfg, settings, {"start": theta0, "tuned": theta}, hp)
+        held = heldout(case, param, eval_cfg, settings, {"start": theta0, "tuned": theta}, hp,
+                       stiffness_dt=step_of(config))
         counter.value_plants += round(2 * settings.heldout * step_of(config) / step_of(eval_cfg))
     if progress:
         progress(total, total, "held-out check")
