@@ -8,9 +8,10 @@ to the joint rank test (docs/scenario_tuning.md, "The step check and chaos"):
 
     python -m experiments.step_recheck OUT_DIR [--set KEY=VALUE ...] [--rounds] [--out FILE]
 
-``--rounds`` also takes each round's result on the scenario set that round solved on, at the case's
-step and at a quarter of it: the largest per-plant change of peak |e1|, peak |u| and ISE, and the
-set's peak |u| at both steps. Would a check inside the loop have seen a result go wrong?
+``--rounds`` also takes each round's result on the scenario set that round solved on, at the step
+it was solved at and at a quarter of it: the largest per-plant change of peak |e1|, peak |u| and
+ISE, the set's peak |u| and its largest h per constraint at both steps, and the tuner's own round
+check (:func:`tuning.scenario.round_check`). Would the check inside the loop refine there?
 
 ``--set`` repeats what the run was given (for example ``--set uncertainty.seed=2027``). The case is the
 default one, ``phajax/cases/paper_sim_uncertain.toml``, or ``--case``.
@@ -53,17 +54,23 @@ def recheck(out_dir: Path, sets=(), case_file: str = CASE, with_rounds: bool = F
     rounds = []
     if with_rounds:
         s0 = dataclasses.replace(s, stiffness=0.0)
-        coarse = sc.evaluator(loaded.case, plan.param, loaded.config, s0)
-        fine = sc.evaluator(loaded.case, plan.param, sc.at_step(loaded.config, loaded.config.dt / 4), s0)
         for r in hist["rounds"]:
+            dt = r.get("dt", loaded.config.dt)  # the step the round was solved at
+            coarse = sc.evaluator(loaded.case, plan.param, sc.at_step(loaded.config, dt), s0)
+            fine = sc.evaluator(loaded.case, plan.param, sc.at_step(loaded.config, dt / 4), s0)
             before = sum(len(x.get("added", [])) for x in hist["rounds"][: r["round"]])
             solved_on = sc._scenarios(base, pool, dataclasses.replace(st, added=hist["added"][:before]))
             th = np.asarray(plan.param.from_gains(type(loaded.case.gains)(**{k: r["gains"][k] for k in loaded.case.gains._fields}),
                                                   loaded.case.kb, 0.0))
             a, b = coarse.values(th, solved_on), fine.values(th, solved_on)
             rel = {k: float(np.max(np.abs(a[k] - b[k]) / np.abs(b[k]))) for k in ("peak_e1", "max_abs_u", "ise")}
-            rounds.append({"round": r["round"], "set_size": sc._n(solved_on), "max_rel_change": rel,
-                           "max_abs_u_V": [float(a["max_abs_u"].max()), float(b["max_abs_u"].max())]})
+            names = coarse.constraint_names
+            rounds.append({"round": r["round"], "dt": dt, "set_size": sc._n(solved_on), "max_rel_change": rel,
+                           "max_abs_u_V": [float(a["max_abs_u"].max()), float(b["max_abs_u"].max())],
+                           "hmax_by": {k: [float(x), float(y)] for k, x, y in
+                                       zip(names, a["h"].max(axis=0), b["h"].max(axis=0))},
+                           "round_check": sc.round_check(loaded.case, plan.param, sc.at_step(loaded.config, dt), s, th,
+                                                         solved_on)})
     return {"out_dir": str(out_dir), "rounds": rounds, "set": list(sets), "n": chk["n"], "dt": chk["dt"], "dt_fine": chk["dt_fine"],
             "rel_change": chk["rel_change"], "chaos_floor": chk["chaos_floor"],
             "per_metric_passed": chk["per_metric_passed"], "joint_statistic": chk["joint_statistic"],

@@ -313,6 +313,9 @@ def test_step_recheck_reproduces_the_check_a_tune_run_recorded(tmp_path):
     out = step_recheck.main([str(tmp_path / "t"), "--case", str(case), "--out", str(tmp_path / "r.json"), "--rounds"])
     assert [r["round"] for r in out["rounds"]] == [0] and out["rounds"][0]["set_size"] == 2
     assert out["rounds"][0]["max_rel_change"]["ise"] < 1e-3  # 0.2 s: nothing chaotic, RK4's own error
+    r0 = out["rounds"][0]
+    assert r0["round_check"]["passed"] and r0["dt"] == 2.5e-4 and set(r0["hmax_by"]) == {"e1", "s", "effort"}
+    assert r0["round_check"]["hmax_by"]["e1"] == r0["hmax_by"]["e1"][1]  # the check is the fine column
     assert out["n"] == rec["n"] and out["rel_change"] == rec["rel_change"] and out["chaos_floor"] == rec["chaos_floor"]
     assert out["passed"] == rec["passed"] and out["joint_statistic"] == rec["joint_statistic"]
     from phajax.io import json_safe
