@@ -1059,8 +1059,10 @@ def gains_dict(param, theta, ev) -> dict:
 def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *,
          settings: Settings = Settings(), checkpoint: Path | None = None, resume: bool = False,
          meta: dict | None = None, progress=None, log=print) -> Result:
-    """Scenario tuning from θ0: rounds of (restore finite → phase I → phase II → cut) on a growing
-    scenario set, then the quarter-step check and the held-out check.
+    """Scenario tuning from θ0: rounds of (restore finite → phase I → phase II → round check → cut) on
+    a growing scenario set, then the quarter-step check and the held-out check. A round whose result
+    fails :func:`round_check` is solved again at a quarter of the training step, which stays the
+    run's from then on (at most ``refine`` times); the stiffness stays at the case's step.
 
     ``checkpoint``: a JSON file written after every round; with ``resume`` the run continues from it
     and ends with the same numbers as an uninterrupted run. ``progress(done, total, text)`` is called
