@@ -12,7 +12,7 @@ Writes one JSON (and prints it): the device, then
 * ``grad``: for 64 and 1,024 plants (``--grad-plants``), the forward run of a smooth tuning-like
   objective (mean over plants of ISE/kb² + the p-norm of |e1|/kb, a function of the 6 SPC gains
   through log-scale factors θ), its gradient in forward mode (``jax.jacfwd``, 6 tangents) and in
-  checkpointed reverse mode (√N segments), each with XLA's memory figure and its ratio to the
+  checkpointed reverse mode (√N segments, the fused adjoint), each with XLA's memory figure and its ratio to the
   forward run; the two gradients' largest relative difference;
 * ``montecarlo``: one Monte-Carlo of ``--mc-samples`` (10⁵) plants of the robustness study's
   uncertain case over ``--mc-T`` s through :class:`phajax.runner.Runner`, in chunks of

@@ -38,6 +38,7 @@ from .plant import PlantState
 from .references import Reference
 from .signals import Measurement, Signals
 from .skeleton import (  # noqa: F401  (SMOOTH_P, Metrics, checkpoint_segment re-exported)
+    ADJOINTS,
     SMOOTH_P,
     Metrics,
     Stats,
@@ -80,8 +81,10 @@ class SimConfig:
     T: horizon [s]; dt: RK4 step [s]; sample_dt: output and metric sampling period [s], a whole
     multiple of dt; window: (t0, t1) [s] over which MAX, ISE and ITAE are taken, samples with
     t0 < t ≤ t1; observer: ``"derivative"`` (default) or ``"printed"`` reading of eq. (16);
-    checkpoint: samples per rematerialised segment for reverse-mode gradients (0: none; see
-    :func:`checkpoint_segment` for a √N choice).
+    checkpoint: samples per checkpointed segment for reverse-mode gradients (0: none; see
+    :func:`checkpoint_segment` for a √N choice); adjoint: how reverse mode runs backward with
+    checkpoints, ``"fused"`` (the discrete adjoint of :func:`phajax.skeleton.fused_scan`, default)
+    or ``"remat"`` (``jax.checkpoint`` segments, JAX's own scan transpose).
     """
 
     T: float = 20.0
@@ -89,7 +92,8 @@ class SimConfig:
     sample_dt: float = 1e-3
     window: tuple = (16.0, 20.0)
     observer: str = "derivative"
-    checkpoint: int = 0  # samples per jax.checkpoint segment for reverse-mode gradients (0: off)
+    checkpoint: int = 0  # samples per checkpointed segment for reverse-mode gradients (0: off)
+    adjoint: str = "fused"  # with checkpoint > 0: "fused" discrete adjoint or "remat" (jax.checkpoint)
 
     def __post_init__(self):
         for key in ("T", "dt", "sample_dt"):
@@ -108,6 +112,8 @@ class SimConfig:
         if not (isinstance(self.checkpoint, int) and self.checkpoint >= 0
                 and (self.checkpoint == 0 or self.n_samples % self.checkpoint == 0)):
             raise ValueError(f"sim.checkpoint = {self.checkpoint!r} must be 0 or divide the {self.n_samples} samples")
+        if self.adjoint not in ADJOINTS:
+            raise ValueError(f"sim.adjoint = {self.adjoint!r} is not known; allowed: {', '.join(ADJOINTS)}")
         if self.observer not in OBSERVERS:
             raise ValueError(f"sim.observer = {self.observer!r} is not known; allowed: {', '.join(OBSERVERS)}")
 
@@ -294,7 +300,7 @@ def _simulate(case: Case, config: SimConfig, *, save: bool) -> Result:
         # integrate (first sub-step peeled: its stage-1 outputs are the sample at t = i·Ts)
         x_i = c.x
         x, sig = substep(jnp.asarray(0), x_i)
-        x = jax.lax.fori_loop(1, n_sub, lambda j, xx: substep(j, xx)[0], x)
+        x = jax.lax.fori_loop(1, n_sub, lambda j, xx: substep(j, xx)[0], x, unroll=bool(config.checkpoint) and config.adjoint == "fused")
         # check: a state that is non-finite or outside the model's domain is rejected
         ok = all_finite(x) & in_domain(prep.plant, unravel(x).plant.x1)
         x = hold_if_bad(ok, x, x_i)
@@ -304,7 +310,7 @@ def _simulate(case: Case, config: SimConfig, *, save: bool) -> Result:
         return Carry(c.k + config.n_sub, x, stats), out
 
     carry0 = Carry(jnp.asarray(0), x0, start_stats(dtype))
-    carry, outs = scan(sample, carry0, config.n_samples, checkpoint=config.checkpoint)
+    carry, outs = scan(sample, carry0, config.n_samples, checkpoint=config.checkpoint, adjoint=config.adjoint)
     # the final instant t = T: outputs and checks without a further step
     t_end = carry.k.astype(dtype) * dt
     _, sig_end = f(t_end, carry.x)

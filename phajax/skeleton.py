@@ -24,10 +24,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from functools import partial
 from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 SMOOTH_P = 16  # exponent of the p-norms used as smooth maxima (for tuning): ||x||_p >= max|x|
 
@@ -233,18 +235,131 @@ def finish(stats: Stats, *, has_barrier: bool, finite=None) -> Metrics:
 # --- scan ---------------------------------------------------------------------------------------
 
 
-def scan(sample: Callable, carry0, n: int, *, checkpoint: int = 0):
+def scan(sample: Callable, carry0, n: int, *, checkpoint: int = 0, adjoint: str = "fused"):
     """``n`` samples of ``sample(carry, None) -> (carry, out)`` as one ``lax.scan``.
 
-    ``checkpoint`` > 0 groups the samples in segments of that many, each rematerialised in the
-    backward pass (``jax.checkpoint``): reverse-mode memory ~ segments + samples per segment.
+    ``checkpoint`` > 0 prepares the scan for reverse-mode gradients, with checkpoints every
+    ``checkpoint`` samples (memory ~ segments + samples per segment), in one of two ways:
+
+    * ``adjoint="fused"`` (default): :func:`fused_scan`, a discrete adjoint written as a
+      ``jax.custom_vjp`` on the sample interval: the backward pass runs one vjp of the whole
+      sample function per sample, from the sample's stored start, so it is one loop body like the
+      forward one. Reverse mode only (a ``custom_vjp`` has no forward mode).
+    * ``adjoint="remat"``: ``jax.checkpoint`` on each segment, JAX's own transpose of the scan.
     """
+    if checkpoint and adjoint == "fused":
+        return fused_scan(sample, carry0, n, checkpoint)
     if checkpoint:
         segment = jax.checkpoint(lambda c, _: jax.lax.scan(sample, c, None, length=checkpoint))
         carry, outs = jax.lax.scan(segment, carry0, None, length=n // checkpoint)
         outs = jax.tree.map(lambda a: a.reshape((n,) + a.shape[2:]), outs)
         return carry, outs
     return jax.lax.scan(sample, carry0, None, length=n)
+
+
+ADJOINTS = ("fused", "remat")
+
+
+# --- the fused discrete adjoint ------------------------------------------------------------------
+#
+# The loop is x_{k+1} = F(x_k, p) (F: one sample interval, its RK4 sub-steps, checks and
+# statistics), with outputs o_k = O(x_k, p). Its exact discrete adjoint, for a scalar J of
+# (x_N, o_0..o_{N-1}), runs backward:   λ_N = ∂J/∂x_N,
+#     (λ_k, g_k) = vjp of (F, O) at (x_k, p) applied to (λ_{k+1}, ∂J/∂o_k),   ∂J/∂p = Σ_k g_k.
+# The forward pass stores x at the start of every segment of ``segment`` samples; the backward
+# pass recomputes a segment's x_k from its start, then runs the vjps in reverse. Each backward
+# iteration is the vjp of the whole sample function, traced once: XLA compiles it as one loop
+# body, with no per-sample residual arrays to stack and slice (what JAX's own scan transpose does).
+
+
+def _is_diff(leaf) -> bool:
+    return jnp.issubdtype(jnp.result_type(leaf), jnp.inexact)
+
+
+def _split(tree):
+    """The leaves of ``tree`` split into inexact (differentiable) ones and the rest, and a function
+    putting them back."""
+    leaves, treedef = jax.tree.flatten(tree)
+    mask = [_is_diff(leaf) for leaf in leaves]
+    d = [leaf for leaf, m in zip(leaves, mask) if m]
+    o = [leaf for leaf, m in zip(leaves, mask) if not m]
+
+    def join(d, o):
+        d, o = iter(d), iter(o)
+        return jax.tree.unflatten(treedef, [next(d) if m else next(o) for m in mask])
+
+    return d, o, join
+
+
+def _zero_cotangent(leaf):
+    if _is_diff(leaf):
+        return jnp.zeros_like(leaf)
+    return np.zeros(np.shape(leaf), dtype=jax.dtypes.float0)
+
+
+def fused_scan(sample: Callable, carry0, n: int, segment: int):
+    """:func:`scan` with the fused discrete adjoint (see the comment above), checkpointed every
+    ``segment`` samples; ``segment`` must divide ``n``."""
+    if segment <= 0 or n % segment:
+        raise ValueError(f"checkpoint segment {segment!r} must be > 0 and divide the {n} samples")
+    conv, consts = jax.closure_convert(lambda c: sample(c, None), carry0)
+    return _fused(conv, n, segment, carry0, *consts)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(0, 1, 2))
+def _fused(conv, n, segment, carry0, *consts):
+    return jax.lax.scan(lambda c, _: conv(c, *consts), carry0, None, length=n)
+
+
+def _fused_fwd(conv, n, segment, carry0, *consts):
+    def run_segment(c, _):
+        c_end, outs = jax.lax.scan(lambda cc, _: conv(cc, *consts), c, None, length=segment)
+        return c_end, (c, outs)
+
+    carry, (starts, outs) = jax.lax.scan(run_segment, carry0, None, length=n // segment)
+    outs = jax.tree.map(lambda a: a.reshape((n,) + a.shape[2:]), outs)
+    return (carry, outs), (starts, consts)
+
+
+def _fused_bwd(conv, n, segment, res, ct):
+    starts, consts = res
+    ct_carry, ct_outs = ct
+    kd, ko, kjoin = _split(list(consts))
+
+    def vjp_sample(c, ct_next, ct_out):
+        cd, co, cjoin = _split(c)
+
+        def f(cd, kd):
+            c2, out = conv(cjoin(cd, co), *kjoin(kd, ko))
+            return _split(c2)[0], _split(out)[0]
+
+        _, pullback = jax.vjp(f, cd, kd)
+        return pullback((ct_next, _split(ct_out)[0]))
+
+    def back_sample(acc, xs):
+        lam, gk = acc
+        c, ct_out = xs
+        lam, g = vjp_sample(c, lam, ct_out)
+        return (lam, jax.tree.map(jnp.add, gk, g)), None
+
+    def back_segment(acc, xs):
+        start, ct_out_seg = xs
+        _, cs = jax.lax.scan(lambda c, _: (conv(c, *consts)[0], c), start, None, length=segment)
+        acc, _ = jax.lax.scan(back_sample, acc, (cs, ct_out_seg), reverse=True)
+        return acc, None
+
+    ct_outs_seg = jax.tree.map(lambda a: a.reshape((n // segment, segment) + a.shape[1:]), ct_outs)
+    lam0 = _split(ct_carry)[0]
+    g0 = [jnp.zeros_like(k) for k in kd]
+    (lam, g), _ = jax.lax.scan(back_segment, (lam0, g0), (starts, ct_outs_seg), reverse=True)
+    # cotangents in the inputs' structure: float0 zeros for the integer and boolean leaves
+    _, co, cjoin = _split(jax.tree.map(lambda a: a[0], starts))
+    ct_c0 = cjoin(lam, [_zero_cotangent(x) for x in co])
+    ct_k = kjoin(g, [_zero_cotangent(x) for x in ko])
+    return (ct_c0, *ct_k)
+
+
+_fused.defvjp(_fused_fwd, _fused_bwd)
 
 
 def checkpoint_segment(n_samples: int) -> int:

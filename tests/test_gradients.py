@@ -36,3 +36,81 @@ def test_check_grads_of_ise_wrt_each_laws_gains_short_horizon(controller):
         e = jnp.zeros_like(theta).at[i].set(h)
         fd = (float(f(theta + e)) - float(f(theta - e))) / (2 * h)
         assert abs(fd) > 1e-9 * abs(float(f(theta))), (controller, name, fd)
+
+
+def _metrics_and_trajectory_objective(lc, adjoint, checkpoint):
+    """ISE plus a function of the saved trajectory (so output cotangents reach the adjoint too)."""
+    import dataclasses
+
+    base = lc.case
+    cfg = dataclasses.replace(lc.config, checkpoint=checkpoint, adjoint=adjoint)
+
+    def f(theta):
+        g = base.gains.__class__(*jnp.exp(theta))
+        case = base.__class__(**{**base.__dict__, "gains": g})
+        r = simulate(case, cfg, save=True)
+        return r.metrics.ise * 1e12 + r.metrics.soft_e1_ratio + jnp.sum(r.trajectory.signals.u ** 2) * 1e-3
+
+    return f
+
+
+@pytest.mark.parametrize("controller", ["spc", "rnc", "bdc"])
+def test_fused_adjoint_agrees_with_forward_mode_jax_remat_and_central_differences(controller):
+    # the fused discrete adjoint (phajax.skeleton.fused_scan) is an independent implementation of
+    # reverse mode: it must equal forward mode to 1e-8 relative, JAX's own checkpointed transpose,
+    # and central differences; the trajectory term checks the output cotangents
+    lc = paper_case(controller, T=0.1, window=[0.0, 0.1])
+    theta = jnp.log(jnp.stack(list(lc.case.gains)))
+    fused = _metrics_and_trajectory_objective(lc, "fused", 10)
+    g_fused = np.asarray(jax.grad(fused)(theta))
+    g_fwd = np.asarray(jax.jacfwd(_metrics_and_trajectory_objective(lc, "fused", 0))(theta))
+    g_remat = np.asarray(jax.grad(_metrics_and_trajectory_objective(lc, "remat", 10))(theta))
+    np.testing.assert_allclose(g_fused, g_fwd, rtol=1e-8, atol=1e-12 * np.max(np.abs(g_fwd)))
+    np.testing.assert_allclose(g_fused, g_remat, rtol=1e-8, atol=1e-12 * np.max(np.abs(g_fwd)))
+    h = 1e-4
+    for i in range(theta.size):
+        e = jnp.zeros_like(theta).at[i].set(h)
+        fd = (float(fused(theta + e)) - float(fused(theta - e))) / (2 * h)
+        assert abs(g_fused[i] - fd) <= 1e-4 * max(abs(fd), 1e-6 * np.max(np.abs(g_fwd))), (i, g_fused[i], fd)
+    # the primal value is the plain scan's
+    np.testing.assert_allclose(float(fused(theta)), float(_metrics_and_trajectory_objective(lc, "fused", 0)(theta)),
+                               rtol=1e-13)
+
+
+def test_fused_adjoint_under_vmap_with_shared_gains_matches_a_loop_over_plants():
+    # gains shared by the batch (in_axes None), plant mass batched: the adjoint's cotangent for the
+    # shared gains is the sum over plants, as a Python loop of single-plant gradients gives
+    import dataclasses
+
+    lc = paper_case("spc", T=0.05, window=[0.0, 0.05])
+    cfg = dataclasses.replace(lc.config, checkpoint=5, adjoint="fused")
+    masses = jnp.array([6.5, 8.0, 9.5])
+    base = lc.case
+
+    def one(theta, m):
+        g = base.gains.__class__(*jnp.exp(theta))
+        case = dataclasses.replace(base, gains=g, plant=base.plant._replace(m=m))
+        return simulate(case, cfg, save=False).metrics.ise * 1e12
+
+    theta = jnp.log(jnp.stack(list(base.gains)))
+    g_batch = jax.grad(lambda th: jnp.sum(jax.vmap(one, in_axes=(None, 0))(th, masses)))(theta)
+    g_loop = sum(jax.grad(one)(theta, m) for m in masses)
+    np.testing.assert_allclose(np.asarray(g_batch), np.asarray(g_loop), rtol=1e-10)
+
+
+def test_unknown_adjoint_is_refused_by_name():
+    from phajax.simulate import SimConfig
+
+    with pytest.raises(ValueError, match="sim.adjoint = 'magic'.*fused, remat"):
+        SimConfig(adjoint="magic")
+
+
+def test_bench_grad_runs_its_fused_and_forward_mode_columns():
+    from benchmarks import bench_grad
+
+    out = bench_grad.main(["--plants", "2", "--T", "0.02", "--variants", "rev_fused,fwd_jacfwd"])
+    row = out["rows"][0]
+    assert row["plants"] == 2 and row["checkpoint_segment_samples"] > 0
+    for k in ("rev_fused", "fwd_jacfwd"):
+        assert row[k]["ratio_to_forward"] > 0 and row[k]["memory_mib"] is not None
+    assert "rev_checkpointed" not in row

@@ -78,6 +78,20 @@ def test_rev_and_fwd_gradients_agree():
     np.testing.assert_allclose(np.asarray(g1), np.asarray(g2), rtol=1e-8, atol=1e-12)
 
 
+def test_auto_gradient_picks_by_the_measured_cost_table():
+    from tuning.optimize import GRAD_COST_6, pick_grad
+
+    # at each measured batch size, the cheaper of the two measured ratios
+    for n, (fwd, rev) in GRAD_COST_6.items():
+        assert pick_grad(n, 6) == ("rev" if rev < fwd else "fwd"), n
+    assert pick_grad(4, 6) == "fwd"  # the Adam tuner's default 4 training plants: forward mode, as before
+    assert pick_grad(1, 200) == "rev"  # many parameters: the adjoint's cost does not grow with them
+    assert pick_grad(10 ** 6, 6) == pick_grad(max(GRAD_COST_6), 6)  # beyond the table: its last row
+    lc = parse({**SHORT, "controller": {"kind": "spc"}})
+    assert Problem(lc, Parameterisation("spc"), Objective(), 2, 0, "auto").grad == "fwd"
+    assert Settings().grad == "auto"
+
+
 def test_a_breached_candidate_gets_a_finite_cost_and_gradient():
     lc = parse({**SHORT, "controller": {"kind": "spc"}, "initial": {"v": 0.01}})
     p = Parameterisation("spc")

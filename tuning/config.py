@@ -19,7 +19,7 @@ which the scenario tuner does not run yet). The keys of ``method = "adam"``:
     samples = 4          # training plants (from [uncertainty]; the nominal plant without it)
     val_samples = 8      # validation plants (seed + 1)
     lr = 0.05            # Adam learning rate (cosine decay to 10 %)
-    grad = "fwd"         # "fwd" (forward mode, default: faster here), "rev" (checkpointed reverse) or
+    grad = "auto"        # "auto" (fwd or rev by the measured cost table), "fwd" (forward mode), "rev" (the fused adjoint) or
                          # "secant" (central differences, step secant_h in log gain: the virtual rig)
     secant_h = 0.03
     max_halvings = 5     # candidate step halvings before a step is rejected (a rejected step ends the run)

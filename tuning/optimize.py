@@ -54,7 +54,28 @@ from .objective import Objective, aggregate, breached, per_plant_cost, terms
 from .parameterisation import Parameterisation
 
 
-GRADS = ("fwd", "rev", "secant")
+GRADS = ("auto", "fwd", "rev", "secant")
+
+# Value + gradient of the 20 s objective as a multiple of one forward run, with 6 parameters, by
+# batch size: (forward mode, reverse mode by the fused adjoint). Measured by
+# ``python -m benchmarks.bench_grad`` (docs/performance.md, "The fused discrete adjoint");
+# ``grad = "auto"`` picks from it.
+GRAD_COST_6 = {1: (5.01, 28.0), 8: (15.1, 18.7), 16: (12.1, 15.7), 32: (12.4, 13.7), 64: (12.5, 11.1), 256: (11.6, 8.37)}
+
+
+def pick_grad(plants: int, params: int) -> str:
+    """``"fwd"`` or ``"rev"``, whichever :data:`GRAD_COST_6` makes cheaper for this many plants and
+    parameters: forward mode's tangent part scaled by params/6 (one tangent per parameter),
+    reverse mode's independent of the parameter count; linear in log(plants) between the measured
+    batch sizes, the end rows beyond them."""
+    ns = sorted(GRAD_COST_6)
+    x = min(max(plants, ns[0]), ns[-1])
+    hi = next(n for n in ns if n >= x)
+    lo = max(n for n in ns if n <= x)
+    w = 0.0 if hi == lo else (np.log(x) - np.log(lo)) / (np.log(hi) - np.log(lo))
+    fwd, rev = ((1 - w) * a + w * b for a, b in zip(GRAD_COST_6[lo], GRAD_COST_6[hi]))
+    fwd = 1.0 + (fwd - 1.0) * params / 6.0
+    return "rev" if rev < fwd else "fwd"
 
 
 @dataclass(frozen=True)
@@ -67,8 +88,8 @@ class Settings:
     val_every: int = 5
     patience: int = 4
     max_halvings: int = 5
-    grad: str = "fwd"  # "fwd" (jacfwd, the default by measurement: docs/performance.md), "rev" (checkpointed)
-    # or "secant" (central differences of step secant_h in θ: the virtual rig's default, cheaper there per
+    grad: str = "auto"  # "auto" (fwd or rev by pick_grad's measured table), "fwd" (jacfwd), "rev" (the fused
+    # adjoint, checkpointed) or "secant" (central differences of step secant_h in θ: the virtual rig's default, cheaper there per
     # step than fwd for the same gains, docs/tuning.md)
     secant_h: float = 0.03
 
@@ -126,8 +147,11 @@ class Problem:
                  grad: str = "fwd", secant_h: float = 0.03, extra: tuple = ()):
         self.loaded, self.param, self.obj = loaded, param, obj
         cfg = loaded.config
-        self.config = dataclasses.replace(cfg, checkpoint=checkpoint_segment(cfg.n_samples) if grad == "rev" else 0)
         self.members = _members(n, seed_offset, extra) if _uncertain(loaded) else ((seed_offset, 0),)
+        if grad == "auto":
+            grad = "fwd" if loaded.rig is not None else pick_grad(len(self.members), len(param.names))
+        self.grad = grad
+        self.config = dataclasses.replace(cfg, checkpoint=checkpoint_segment(cfg.n_samples) if grad == "rev" else 0)
         self.batch, self.axes, self.n = _batch(loaded, self.members)
         run = _runner(loaded, self.config, grad)
         # the noise seeds of a rig case, fixed per plant for the run (common random numbers);
