@@ -321,6 +321,26 @@ def test_step_recheck_reproduces_the_check_a_tune_run_recorded(tmp_path):
     from phajax.io import json_safe
 
     assert json.loads((tmp_path / "r.json").read_text()) == json.loads(json.dumps(json_safe(out)))
+    # the step ladder on held-out plants from the same run: the reference row is itself, and on a
+    # 0.2 s run (nothing chaotic) each plant's ISE settles to RK4's own error
+    from experiments import step_ladder
+
+    lad = step_ladder.main([str(tmp_path / "t"), "--case", str(case), "--plants", "3", "--steps", "1,4",
+                            "--out", str(tmp_path / "l.json")])
+    for name in ("start", "tuned"):
+        rows = lad["gains"][name]
+        assert [r["q"] for r in rows] == [1, 4] and rows[0]["ratio_max"] == 1.0 and rows[0]["nonfinite"] == 0
+        assert abs(rows[1]["ratio_max"] - 1.0) < 1e-3 and rows[1]["median_ise_mm2s"] > 0
+    assert json.loads((tmp_path / "l.json").read_text())["plants"] == 3
+    # the burst probe on one of those held-out plants: a 1e-12 nudge stays tiny on a 0.2 s run
+    # (no burst yet), and the frozen abscissa is sampled along the run
+    from experiments import burst_probe
+
+    b = burst_probe.main([str(tmp_path / "t" / "history.json"), "--case", str(case), "--plant", "1", "--eps", "1e-12",
+                          "--out", str(tmp_path / "b.json")])
+    assert b["plant"] == 1 and b["ise_mm2s"] > 0 and len(b["nudges"]) == 1
+    assert b["nudges"][0]["ise_rel_change"] < 1e-6 and max(b["nudges"][0]["max_dy_per_s_m"]) < 1e-9
+    assert 0.0 <= b["abscissa"]["fraction_positive"] <= 1.0 and np.isfinite(b["abscissa"]["max"])
 
 
 def test_rk4_amplification_is_what_one_rk4_step_does_to_an_oscillating_mode():

@@ -57,6 +57,25 @@ def test_jacobian_matches_central_differences(setup):
             np.testing.assert_allclose(an, fd, rtol=2e-3, atol=1e-6 * max(1.0, np.abs(fd).max()))
 
 
+def test_the_measure_adds_the_resolution_floor_and_its_jacobian_shrinks_below_it(setup):
+    # F's per-plant term is log(ISE + resolution²·window) in mm²·s: with resolution 0 it is log ISE;
+    # the Jacobian of the floored term is ISE/(ISE + floor) times that of log ISE
+    lc, spec, ev, theta0, plants = setup
+    bare = sc.evaluator(lc.case, PARAM, CFG, sc.Settings(resolution=0.0))
+    res = 2e-6
+    floored = sc.evaluator(lc.case, PARAM, CFG, sc.Settings(resolution=res))
+    v0, j0 = bare.jacobian(theta0, plants)
+    v1, j1 = floored.jacobian(theta0, plants)
+    ise_mm = np.asarray(v0["ise"]) * 1e6
+    floor = (res * 1e3) ** 2 * (CFG.window[1] - CFG.window[0])
+    np.testing.assert_allclose(v0["logise"], np.log(ise_mm), rtol=1e-12)
+    np.testing.assert_allclose(v1["logise"], np.log(ise_mm + floor), rtol=1e-12)
+    w = ise_mm / (ise_mm + floor)
+    np.testing.assert_allclose(j1["logise"], w[:, None] * j0["logise"], rtol=1e-9, atol=1e-14)
+    np.testing.assert_array_equal(v0["h"], v1["h"])  # the constraints do not see it
+    assert 0.0 < w.min() < 1.0
+
+
 def test_forward_difference_jacobian_is_one_batch_and_matches_the_exact_one(setup):
     """``jacobian = "fd"``: θ and its d neighbours in one vmapped call; at a small step it agrees with
     forward mode, at the default step (1e-3) to its first-order error."""
@@ -292,6 +311,7 @@ def test_the_joint_rank_test_fails_a_step_far_above_every_nudge_and_is_the_plain
     ({"constraint": "hard"}, "tuning.constraint"), ({"samples": 0}, "tuning.samples"), ({"pool": 0}, "tuning.pool"),
     ({"stiffness": 3.0}, "tuning.stiffness"), ({"alpha": float("nan")}, "tuning.alpha"), ({"rounds": 1.5}, "tuning.rounds"),
     ({"popsize": 0}, "tuning.popsize"), ({"solver": "bfgs"}, "tuning.solver"), ({"sigma": 0.0}, "tuning.sigma"), ({"generations": -1}, "tuning.generations"),
+    ({"resolution": -1e-6}, "tuning.resolution"), ({"resolution": float("inf")}, "tuning.resolution"),
 ])
 def test_a_bad_setting_is_refused_naming_the_key(kw, key):
     with pytest.raises(CaseError, match=key.replace(".", r"\.")):

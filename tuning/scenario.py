@@ -2,7 +2,8 @@
 
 The problem, as a user states it::
 
-    minimise_θ   F(θ) = measure over the random training plants S0 of ISE_i(θ)   (logmean, mean or cvar)
+    minimise_θ   F(θ) = measure over the random training plants S0 of ISE_i(θ) + ISE_res   (logmean, mean or cvar;
+                                  ISE_res = resolution²·window: errors below the sensor's resolution earn nothing)
     subject to   h_e,i = log(‖e1/kb‖_p,i / (1 − margin)) ≤ 0        every plant i of S ⊇ S0
                  h_s,i = log(‖s/ρ‖_p,i  / (1 − margin)) ≤ 0        (SPC, a law with a barrier)
                  h_λ,i = log(|λ|max,i · dt / κ)          ≤ 0        (stiffness: the run's RK4 step stays
@@ -108,6 +109,8 @@ class Settings:
     """``[tuning]`` of ``method = "scenario"`` (every field is a key; see docs/tuning.md)."""
 
     measure: str = "logmean"  # F: mean of log ISE (a smooth stand-in for the median), log of mean ISE, CVaR
+    resolution: float = 0.0  # [m] RMS tracking error below which F stops rewarding: ISE + resolution²·window
+    # enters F (0, the default: ISE alone; 1e-6 measured in docs/scenario_tuning.md, "Resolution")
     alpha: float = 0.9  # CVaR level
     margin: float = 0.05  # keep ‖e1/kb‖ and ‖s/ρ‖ below 1 − margin on every scenario
     constraint: str = "soft"  # "soft" (p-norm smooth peaks) or "exact" (the peaks)
@@ -152,6 +155,7 @@ class Settings:
         _finite("alpha", self.alpha, 0.0, 1.0, low_open=True, high_open=True)
         _finite("stiffness", self.stiffness, 0.0, RK4_REAL_BOUND)
         _finite("u_max", self.u_max, 0.0)
+        _finite("resolution", self.resolution, 0.0)
         for k in ("box", "step_box", "dt_tol", "sigma", "sigma_min", "sigma_phase2", "fd_step"):
             _finite(k, getattr(self, k), 0.0, low_open=True)
         _finite("slack", self.slack, 0.0, 1.0)
@@ -248,6 +252,9 @@ class Evaluator:
         lim = 1.0 - settings.margin
         kappa, dt = settings.stiffness, stiffness_dt or step_of(config)
         observer = config.config.observer if self.rig else config.observer
+        t0, t1 = (config.config if self.rig else config).window
+        # the resolution floor of F, in mm²·s: the ISE of an RMS error of ``resolution`` over the window
+        floor = (settings.resolution * 1e3) ** 2 * (t1 - t0)
         if self.rig and kappa > 0:
             raise CaseError(f"tuning.stiffness = {kappa!r}: the rig's controller is sampled at rig.Ts, so the "
                             "continuous loop's fastest mode does not bound its step; use 0 on a [rig] case "
@@ -274,7 +281,8 @@ class Evaluator:
             ratios = jnp.stack(ratios)
             ok = m.finite & jnp.isfinite(m.ise) & jnp.all(jnp.isfinite(ratios))
             h = jnp.where(ok, jnp.log(jnp.maximum(ratios, 1e-300)), NONFINITE_H)
-            logise = jnp.where(ok, jnp.log(jnp.maximum(m.ise, 1e-300) * 1e6), NONFINITE_LOGISE)
+            ise_mm = m.ise * 1e6 + floor if floor > 0 else jnp.maximum(m.ise, 1e-300) * 1e6
+            logise = jnp.where(ok, jnp.log(jnp.where(ok, ise_mm, 1.0)), NONFINITE_LOGISE)
             out = {"logise": logise, "h": h}
             aux = {**out, "ise": jnp.where(ok, m.ise, jnp.inf), "peak_e1": m.peak_abs_e1,
                    "s_ratio": m.max_s_over_rho if m.has_barrier else jnp.zeros(()), "lam_dt": lam * dt,
@@ -464,7 +472,7 @@ _EVALUATORS: dict = {}
 def evaluator(case, param: Parameterisation, config, settings: Settings, stiffness_dt: float | None = None) -> Evaluator:
     """A shared :class:`Evaluator` per (case, parameterisation, step, settings that shape it): compiled once."""
     stiffness_dt = stiffness_dt or step_of(config)
-    shape = (settings.margin, settings.constraint, settings.stiffness, settings.u_max, stiffness_dt)
+    shape = (settings.margin, settings.constraint, settings.stiffness, settings.u_max, settings.resolution, stiffness_dt)
     run = (id(config.params), config.config, config.seed) if isinstance(config, RigSetup) else config
     key = (id(case), param.controller, repr(sorted(param.bounds.items())), run, shape)
     if key not in _EVALUATORS:
