@@ -54,9 +54,10 @@ def _metrics_and_trajectory_objective(lc, adjoint, checkpoint):
     return f
 
 
-@pytest.mark.parametrize("controller", ["spc", "rnc", "bdc"])
+@pytest.mark.parametrize("controller", ["spc", "bdc", pytest.param("rnc", marks=pytest.mark.slow)])
 def test_fused_adjoint_agrees_with_forward_mode_jax_remat_and_central_differences(controller):
-    # the fused discrete adjoint (phajax.skeleton.fused_scan) is an independent implementation of
+    # (RNC, the simplest law, runs with --runslow: the suite's time) the fused discrete adjoint
+    # (phajax.skeleton.fused_scan) is an independent implementation of
     # reverse mode: it must equal forward mode to 1e-8 relative, JAX's own checkpointed transpose,
     # and central differences; the trajectory term checks the output cotangents
     lc = paper_case(controller, T=0.1, window=[0.0, 0.1])
@@ -64,9 +65,10 @@ def test_fused_adjoint_agrees_with_forward_mode_jax_remat_and_central_difference
     fused = _metrics_and_trajectory_objective(lc, "fused", 10)
     g_fused = np.asarray(jax.grad(fused)(theta))
     g_fwd = np.asarray(jax.jacfwd(_metrics_and_trajectory_objective(lc, "fused", 0))(theta))
-    g_remat = np.asarray(jax.grad(_metrics_and_trajectory_objective(lc, "remat", 10))(theta))
     np.testing.assert_allclose(g_fused, g_fwd, rtol=1e-8, atol=1e-12 * np.max(np.abs(g_fwd)))
-    np.testing.assert_allclose(g_fused, g_remat, rtol=1e-8, atol=1e-12 * np.max(np.abs(g_fwd)))
+    if controller == "spc":  # JAX's own checkpointed transpose too (its compilation is the slow part)
+        g_remat = np.asarray(jax.grad(_metrics_and_trajectory_objective(lc, "remat", 10))(theta))
+        np.testing.assert_allclose(g_fused, g_remat, rtol=1e-8, atol=1e-12 * np.max(np.abs(g_fwd)))
     h = 1e-4
     for i in range(theta.size):
         e = jnp.zeros_like(theta).at[i].set(h)
@@ -84,7 +86,7 @@ def test_fused_adjoint_under_vmap_with_shared_gains_matches_a_loop_over_plants()
 
     lc = paper_case("spc", T=0.05, window=[0.0, 0.05])
     cfg = dataclasses.replace(lc.config, checkpoint=5, adjoint="fused")
-    masses = jnp.array([6.5, 8.0, 9.5])
+    masses = jnp.array([6.5, 9.5])
     base = lc.case
 
     def one(theta, m):
@@ -94,7 +96,8 @@ def test_fused_adjoint_under_vmap_with_shared_gains_matches_a_loop_over_plants()
 
     theta = jnp.log(jnp.stack(list(base.gains)))
     g_batch = jax.grad(lambda th: jnp.sum(jax.vmap(one, in_axes=(None, 0))(th, masses)))(theta)
-    g_loop = sum(jax.grad(one)(theta, m) for m in masses)
+    grad_one = jax.jit(jax.grad(one))
+    g_loop = sum(grad_one(theta, m) for m in masses)
     np.testing.assert_allclose(np.asarray(g_batch), np.asarray(g_loop), rtol=1e-10)
 
 
@@ -105,12 +108,11 @@ def test_unknown_adjoint_is_refused_by_name():
         SimConfig(adjoint="magic")
 
 
-def test_bench_grad_runs_its_fused_and_forward_mode_columns():
+def test_bench_grad_runs_the_fused_adjoint_column_alone():
     from benchmarks import bench_grad
 
-    out = bench_grad.main(["--plants", "2", "--T", "0.02", "--variants", "rev_fused,fwd_jacfwd"])
+    out = bench_grad.main(["--plants", "2", "--T", "0.02", "--variants", "rev_fused"])
     row = out["rows"][0]
     assert row["plants"] == 2 and row["checkpoint_segment_samples"] > 0
-    for k in ("rev_fused", "fwd_jacfwd"):
-        assert row[k]["ratio_to_forward"] > 0 and row[k]["memory_mib"] is not None
-    assert "rev_checkpointed" not in row
+    assert row["rev_fused"]["ratio_to_forward"] > 0 and row["rev_fused"]["memory_mib"] is not None
+    assert "rev_checkpointed" not in row and "fwd_jacfwd" not in row

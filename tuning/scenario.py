@@ -281,8 +281,10 @@ class Evaluator:
             ratios = jnp.stack(ratios)
             ok = m.finite & jnp.isfinite(m.ise) & jnp.all(jnp.isfinite(ratios))
             h = jnp.where(ok, jnp.log(jnp.maximum(ratios, 1e-300)), NONFINITE_H)
-            ise_mm = m.ise * 1e6 + floor if floor > 0 else jnp.maximum(m.ise, 1e-300) * 1e6
-            logise = jnp.where(ok, jnp.log(jnp.where(ok, ise_mm, 1.0)), NONFINITE_LOGISE)
+            if floor > 0:
+                logise = jnp.where(ok, jnp.log(jnp.where(ok, m.ise * 1e6 + floor, 1.0)), NONFINITE_LOGISE)
+            else:  # written as before the floor existed: the same expression compiles to the same bits
+                logise = jnp.where(ok, jnp.log(jnp.maximum(m.ise, 1e-300) * 1e6), NONFINITE_LOGISE)
             out = {"logise": logise, "h": h}
             aux = {**out, "ise": jnp.where(ok, m.ise, jnp.inf), "peak_e1": m.peak_abs_e1,
                    "s_ratio": m.max_s_over_rho if m.has_barrier else jnp.zeros(()), "lam_dt": lam * dt,
