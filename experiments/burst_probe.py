@@ -11,7 +11,10 @@ index ``--plant``), at the start or the tuned gains, at the case's step:
 * the per-second RMS of e1 [m].
 
     python -m experiments.burst_probe OUT_DIR [--set KEY=VALUE ...] [--plant 0] [--gains tuned|start]
-                                       [--eps 1e-12,1e-9] [--out FILE]
+                                       [--eps 1e-12,1e-9] [--out FILE] [--plot FILE.png]
+
+``--plot`` draws, per second of the run, the nudged runs' largest |Δy|, the RMS of e1, and the frozen
+loop's largest Re λ (log scale for the first two).
 
 OUT_DIR is the run's output folder or its ``history.json``. The question it answers: is the
 sensitivity of a plant's ISE a positive Lyapunov exponent (growth all along), or growth confined
@@ -88,17 +91,40 @@ def probe(out_dir: Path, sets=(), case_file: str = CASE, plant: int = 0, which: 
     return res
 
 
+def plot(res: dict, path: Path) -> Path:
+    from phajax import plotstyle as ps
+
+    fig, (a1, a2) = ps.figure(2, 1, figsize=(7, 5.2), sharex=True)
+    secs = np.arange(len(res["rms_e1_per_s_m"]))
+    for n in res["nudges"]:
+        a1.semilogy(secs + 0.5, np.maximum(n["max_dy_per_s_m"], 1e-18), "o-", ms=3, label=f"max |Δy|, masses × (1 + {n['eps']:g})")
+    a1.semilogy(secs + 0.5, res["rms_e1_per_s_m"], "k--", label="RMS e1 (un-nudged)")
+    a1.legend(fontsize=8)
+    ps.label(a1, x="t [s]", y="max abs(Δy), RMS e1, per second [m]",
+             title=f"held-out plant {res['plant']}, {res['gains']} gains, dt = {res['dt']:g} s")
+    ab = res["abscissa"]["max_per_s"]
+    a2.plot(np.arange(len(ab)) + 0.5, ab, "s-", ms=3)
+    a2.axhline(0.0, color="grey", lw=0.8)
+    a2.set_ylim(min(-5.0, min(ab)), max(ab[2:] + [1.0]) * 1.5)  # the first seconds' start transient off the scale
+    ps.label(a2, x="t [s]", y="largest Re λ, frozen loop [1/s]",
+             title=f"positive {100 * res['abscissa']['fraction_positive']:.0f} % of the time")
+    return ps.save(fig, path)
+
+
 def main(argv=None) -> dict:
     ap = run_arguments(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     ap.add_argument("--plant", type=int, default=0)
     ap.add_argument("--gains", choices=("tuned", "start"), default="tuned")
     ap.add_argument("--eps", default="1e-12,1e-9")
+    ap.add_argument("--plot", type=Path, default=None)
     a = ap.parse_args(argv)
     if a.plant < 0:
         ap.error(f"--plant {a.plant}: a held-out index >= 0")
     res = probe(a.out_dir, a.set, a.case, a.plant, a.gains, tuple(float(x) for x in a.eps.split(",")))
     if a.out is not None:
         write_json(a.out, res)
+    if a.plot is not None:
+        plot(res, a.plot)
     print(json.dumps(json_safe(res), indent=1))
     return res
 

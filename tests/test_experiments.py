@@ -337,7 +337,8 @@ def test_step_recheck_reproduces_the_check_a_tune_run_recorded(tmp_path):
     from experiments import burst_probe
 
     b = burst_probe.main([str(tmp_path / "t" / "history.json"), "--case", str(case), "--plant", "1", "--eps", "1e-12",
-                          "--out", str(tmp_path / "b.json")])
+                          "--out", str(tmp_path / "b.json"), "--plot", str(tmp_path / "b.png")])
+    assert (tmp_path / "b.png").stat().st_size > 0
     assert b["plant"] == 1 and b["ise_mm2s"] > 0 and len(b["nudges"]) == 1
     assert b["nudges"][0]["ise_rel_change"] < 1e-6 and max(b["nudges"][0]["max_dy_per_s_m"]) < 1e-9
     assert 0.0 <= b["abscissa"]["fraction_positive"] <= 1.0 and np.isfinite(b["abscissa"]["max"])

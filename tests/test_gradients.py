@@ -55,18 +55,18 @@ def _metrics_and_trajectory_objective(lc, adjoint, checkpoint):
 
 
 @pytest.mark.parametrize("controller", ["spc", "bdc", pytest.param("rnc", marks=pytest.mark.slow)])
-def test_fused_adjoint_agrees_with_forward_mode_jax_remat_and_central_differences(controller):
-    # (RNC, the simplest law, runs with --runslow: the suite's time) the fused discrete adjoint
-    # (phajax.skeleton.fused_scan) is an independent implementation of
-    # reverse mode: it must equal forward mode to 1e-8 relative, JAX's own checkpointed transpose,
-    # and central differences; the trajectory term checks the output cotangents
+def test_fused_adjoint_agrees_with_forward_mode_central_differences_and_jax_remat(controller):
+    # the fused discrete adjoint (phajax.skeleton.fused_scan) is an independent implementation of
+    # reverse mode: it must equal forward mode to 1e-8 relative and central differences, and (with
+    # --runslow, the suite's time: RNC, the simplest law) JAX's own checkpointed transpose; the
+    # trajectory term checks the output cotangents
     lc = paper_case(controller, T=0.1, window=[0.0, 0.1])
     theta = jnp.log(jnp.stack(list(lc.case.gains)))
     fused = _metrics_and_trajectory_objective(lc, "fused", 10)
     g_fused = np.asarray(jax.grad(fused)(theta))
     g_fwd = np.asarray(jax.jacfwd(_metrics_and_trajectory_objective(lc, "fused", 0))(theta))
     np.testing.assert_allclose(g_fused, g_fwd, rtol=1e-8, atol=1e-12 * np.max(np.abs(g_fwd)))
-    if controller == "spc":  # JAX's own checkpointed transpose too (its compilation is the slow part)
+    if controller == "rnc":  # JAX's own checkpointed transpose too (its compilation is the slow part)
         g_remat = np.asarray(jax.grad(_metrics_and_trajectory_objective(lc, "remat", 10))(theta))
         np.testing.assert_allclose(g_fused, g_remat, rtol=1e-8, atol=1e-12 * np.max(np.abs(g_fwd)))
     h = 1e-4
@@ -108,6 +108,7 @@ def test_unknown_adjoint_is_refused_by_name():
         SimConfig(adjoint="magic")
 
 
+@pytest.mark.slow
 def test_bench_grad_runs_the_fused_adjoint_column_alone():
     from benchmarks import bench_grad
 
