@@ -97,10 +97,10 @@ def plot(res: dict, path: Path) -> Path:
     fig, (a1, a2) = ps.figure(2, 1, figsize=(7, 5.2), sharex=True)
     secs = np.arange(len(res["rms_e1_per_s_m"]))
     for n in res["nudges"]:
-        a1.semilogy(secs + 0.5, np.maximum(n["max_dy_per_s_m"], 1e-18), "o-", ms=3, label=f"max |Δy|, masses × (1 + {n['eps']:g})")
-    a1.semilogy(secs + 0.5, res["rms_e1_per_s_m"], "k--", label="RMS e1 (un-nudged)")
+        a1.semilogy(secs + 0.5, np.maximum(n["max_dy_per_s_m"], 1e-18), "o-", ms=3, label=f"max abs(Δy) in the second, masses × (1 + {n['eps']:g})")
+    a1.semilogy(secs + 0.5, res["rms_e1_per_s_m"], "k--", label="RMS e1 in the second (un-nudged)")
     a1.legend(fontsize=8)
-    ps.label(a1, x="t [s]", y="max abs(Δy), RMS e1, per second [m]",
+    ps.label(a1, x="t [s]", y="per second [m]",
              title=f"held-out plant {res['plant']}, {res['gains']} gains, dt = {res['dt']:g} s")
     ab = res["abscissa"]["max_per_s"]
     a2.plot(np.arange(len(ab)) + 0.5, ab, "s-", ms=3)
