@@ -42,7 +42,7 @@ from tuning import scenario as sc
 
 def probe(out_dir: Path, sets=(), case_file: str = CASE, plant: int = 0, which: str = "tuned",
           eps=(1e-12, 1e-9), every: float = 0.01) -> dict:
-    from experiments.cliff_indicator import frozen_jacobian, with_gains
+    from experiments.cliff_indicator import BLOCK, frozen_jacobian, indicator_run, with_gains
 
     loaded, plan, hist = load_run(out_dir, sets, case_file)
     theta = jnp.asarray(hist["theta" if which == "tuned" else "theta0"])
@@ -69,8 +69,6 @@ def probe(out_dir: Path, sets=(), case_file: str = CASE, plant: int = 0, which: 
         res["nudges"].append({"eps": e, "ise_rel_change": abs(float(r.metrics.ise) / float(base.metrics.ise) - 1.0),
                               "max_dy_per_s_m": [float(d[i * per:(i + 1) * per].max()) for i in range(secs)]})
     # the frozen loop along the run, at the states of an indicator run at the same step
-    from experiments.cliff_indicator import BLOCK, indicator_run
-
     ind = jax.jit(lambda cc: indicator_run(cc, T=cfg.T, dt=cfg.dt))(c)
     xs = np.asarray(ind.states)  # every BLOCK samples
     stride = max(1, int(round(every / (BLOCK * cfg.sample_dt))))

@@ -286,6 +286,9 @@ def _simulate(case: Case, config: SimConfig, *, save: bool) -> Result:
     n_sub = config.n_sub
     window = Window(*config.window_samples, config.sample_dt)
 
+    # the fused adjoint's vjp body is the whole sample: unrolled sub-steps leave no inner loop in it
+    unroll = bool(config.checkpoint) and config.adjoint == "fused"
+
     def sample(c: Carry, _):
         i = c.k // n_sub  # the sample index, from the step counter carried in the state
         # the reference at every RK4 stage time of this sample interval, in one vector evaluation
@@ -300,7 +303,7 @@ def _simulate(case: Case, config: SimConfig, *, save: bool) -> Result:
         # integrate (first sub-step peeled: its stage-1 outputs are the sample at t = i·Ts)
         x_i = c.x
         x, sig = substep(jnp.asarray(0), x_i)
-        x = jax.lax.fori_loop(1, n_sub, lambda j, xx: substep(j, xx)[0], x, unroll=bool(config.checkpoint) and config.adjoint == "fused")
+        x = jax.lax.fori_loop(1, n_sub, lambda j, xx: substep(j, xx)[0], x, unroll=unroll)
         # check: a state that is non-finite or outside the model's domain is rejected
         ok = all_finite(x) & in_domain(prep.plant, unravel(x).plant.x1)
         x = hold_if_bad(ok, x, x_i)

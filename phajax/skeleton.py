@@ -291,9 +291,8 @@ def _split(tree):
     return d, o, join
 
 
-def _zero_cotangent(leaf):
-    if _is_diff(leaf):
-        return jnp.zeros_like(leaf)
+def _float0_zeros(leaf):
+    """The (symbolic zero) cotangent of an integer or boolean leaf."""
     return np.zeros(np.shape(leaf), dtype=jax.dtypes.float0)
 
 
@@ -354,8 +353,8 @@ def _fused_bwd(conv, n, segment, res, ct):
     (lam, g), _ = jax.lax.scan(back_segment, (lam0, g0), (starts, ct_outs_seg), reverse=True)
     # cotangents in the inputs' structure: float0 zeros for the integer and boolean leaves
     _, co, cjoin = _split(jax.tree.map(lambda a: a[0], starts))
-    ct_c0 = cjoin(lam, [_zero_cotangent(x) for x in co])
-    ct_k = kjoin(g, [_zero_cotangent(x) for x in ko])
+    ct_c0 = cjoin(lam, [_float0_zeros(x) for x in co])
+    ct_k = kjoin(g, [_float0_zeros(x) for x in ko])
     return (ct_c0, *ct_k)
 
 
