@@ -490,6 +490,7 @@ def _tune_scenario(args, loaded, raw, plan, out: Path) -> int:
     from . import case as case_mod
     from . import uncertainty as unc
     from .io import write_json, write_text
+    from .provenance import numerics
 
     from tuning import scenario
 
@@ -520,7 +521,8 @@ def _tune_scenario(args, loaded, raw, plan, out: Path) -> int:
                                        "step_checks": res.step_checks, "eval_dt": res.eval_dt,
                                        "train_dt": res.train_dt, "refinements": st.refinements,
                                        "set_size": res.set_size, "theta0": res.theta0.tolist(),
-                                       "theta": res.theta.tolist(), "found": st.found, "added": st.added})
+                                       "theta": res.theta.tolist(), "found": st.found, "added": st.added,
+                                       "provenance": numerics()})
     write_json(out / "heldout.json", {"seed_offset": scenario.HELDOUT_OFFSET, "dt": res.eval_dt,
                                        "gains": {"start": _gd(g0), "tuned": _gd(g1)}, **res.heldout,
                                        "scenario_bound": res.scenario_bound})
@@ -557,6 +559,14 @@ def _print_heldout(res, s, loaded, say=print):
         say(f"note: round {r['round']}'s result left its constraints at dt = {r['dt_fine']:g} s (largest h "
             f"{max(r['hmax_by'].values()):.3g} against {r['limit']:.3g}: the integrator's doing at dt = {r['dt']:g} s), "
             f"so the run was solved from that round on at dt = {r['dt_fine']:g} s")
+    last = res.state.rounds[-1] if res.state.rounds else {}
+    if not res.state.done and last.get("pool_violating"):
+        by = last.get("pool_hmax_by") or {}
+        worst = max(by, key=by.get) if by else "?"
+        say(f"note: the run stopped at its round limit ({s.rounds}) with {last['pool_violating']} of the pool's "
+            f"{s.pool} plants outside the tuner's own constraints (largest h {last['pool_hmax']:.3g}, on {worst}; "
+            "h > 0 is past (1 - margin) x the bound); the verdict below rests on the held-out plants' kb and barrier, "
+            "and more rounds (--set tuning.rounds=...) would go on cutting")
     if res.eval_dt != dt0:
         where = "where they have converged" if chk["passed"] else "the finest step checked, and they have NOT converged there"
         why = ("the step the last rounds were solved at" if res.eval_dt == res.train_dt

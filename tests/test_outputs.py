@@ -4,6 +4,7 @@ types match, and the provenance (versions, gains, seed, the case as TOML) is the
 
 import csv
 import json
+import platform
 import re
 import tomllib
 from pathlib import Path
@@ -178,6 +179,12 @@ def test_tune_history_and_heldout_json_match_the_schema(tmp_path):
     assert main(["tune", str(case), "--out", str(tmp_path / "t"), "-q"]) == 0
     hist = json.loads((tmp_path / "t" / "history.json").read_text())
     check_json(hist, "tune (scenario): `history.json`")
+    prov = hist["provenance"]  # what the result's last bits depend on, the machine's own values
+    import jax
+    import scipy
+
+    assert prov["jax_version"] == jax.__version__ and prov["scipy_version"] == scipy.__version__
+    assert prov["cpu_vector_isa"] in ("avx512f", "avx2", "avx", "sse2", platform.machine())
     held = json.loads((tmp_path / "t" / "heldout.json").read_text())
     check_json(held, "tune (scenario): `heldout.json`")
     assert held["tuned"]["n"] == 8 and set(held["gains"]["tuned"]) == {"k1", "k2", "h1", "h2", "rho", "r"}

@@ -333,6 +333,10 @@ def test_cli_tune_scenario_default_writes_a_heldout_table_that_an_independent_ru
     assert not (out / "checkpoint.json").exists()
     hist = json.loads((out / "history.json").read_text())
     assert hist["method"] == "scenario" and len(hist["rounds"]) == 1 and hist["step_checks"]
+    last = hist["rounds"][-1]
+    assert max(last["pool_hmax_by"].values()) == last["pool_hmax"]
+    # one round, its limit: the printout says so exactly when pool plants are left outside the constraints
+    assert ("note: the run stopped at its round limit (1) with" in printed) == (last["pool_violating"] > 0)
     held = json.loads((out / "heldout.json").read_text())
     lc = load(case, gains=out / "gains.toml")
     spec = unc.parse(lc.uncertainty, lc.case)
@@ -393,3 +397,28 @@ def test_the_adam_tuners_removed_acceptance_rules_are_unknown_keys(key, value):
     a case that still sets one is told so by name, not silently run without it."""
     with pytest.raises(CaseError, match=f"tuning.{key}: unknown key"):
         tcfg.plan({"method": "adam", key: value}, "spc")
+
+
+def test_the_printout_says_when_the_run_stopped_with_pool_plants_outside_its_constraints():
+    """A run that ends at its round limit with pool plants past (1 - margin) x a bound says how many and on
+    which constraint, before the verdict (the held-out check can pass while the pool is not clean)."""
+    from types import SimpleNamespace
+
+    from phajax.cli import _print_heldout
+
+    chk = {"rel_change": {"median_ise": 0.001}, "allowed": {"median_ise": 0.01}, "nudges": 0, "dt": 2.5e-4,
+           "dt_fine": 6.25e-5, "n": 4, "passed": True}
+    rounds = [{"pool_violating": 37, "pool_hmax": 0.073, "pool_hmax_by": {"e1": -2.6, "stiffness": 0.073}}]
+    settings = SimpleNamespace(rounds=4, pool=1000, dt_tol=0.01)
+    loaded = SimpleNamespace(rig=None, config=SimpleNamespace(dt=2.5e-4), controller="spc")
+
+    def printed(done: bool) -> list:
+        res = SimpleNamespace(step_checks=[chk], heldout={}, eval_dt=2.5e-4, train_dt=2.5e-4,
+                              state=SimpleNamespace(refinements=[], rounds=rounds, done=done))
+        lines = []
+        _print_heldout(res, settings, loaded, lambda *t: lines.append(" ".join(t)))
+        return [ln for ln in lines if ln.startswith("note: the run stopped")]
+
+    note = printed(done=False)
+    assert len(note) == 1 and "37 of the pool's 1000 plants" in note[0] and "on stiffness" in note[0]
+    assert printed(done=True) == []

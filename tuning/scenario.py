@@ -1140,6 +1140,7 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
             last_pool = (theta.copy(), pm)
             row.update(pool_violating=int(np.sum(hmax > 0)), pool_breached=int(pm["breached"].sum()),
                        pool_left_kb=int(pm["violated"].sum()), pool_hmax=float(hmax.max()),
+                       pool_hmax_by=dict(zip(ev.constraint_names, pm["h"].max(axis=0).tolist())),
                        pool_median_ise_mm2s=float(np.median(pm["ise"][pm["finite"]])) * 1e6 if pm["finite"].any()
                        else float("nan"), added=pick)
             st.added = st.added + pick
