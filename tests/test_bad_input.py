@@ -175,6 +175,7 @@ def test_a_truncated_or_foreign_chunk_file_is_recomputed(tmp_path):
     assert _load_chunk(tmp_path / "empty.npz", idx) is None
 
 
+@pytest.mark.slow  # 44 s on the 2-core AVX2 machine: out of CI for the suite's time (passed in the full suite at a94f616)
 def test_resume_over_a_truncated_chunk_gives_the_uninterrupted_result(tmp_path, monkeypatch, uncertain):
     from phajax import runner as mc
 

@@ -86,6 +86,7 @@ def test_bad_tables_exit_2_and_write_nothing(tmp_path, capsys):
     assert_each_exits_2(case, cases, tmp_path, capsys)
 
 
+@pytest.mark.slow  # 76 s on the 2-core AVX2 machine: out of CI for the suite's time (passed in the full suite at a94f616)
 def test_a_table_made_by_the_rig_gives_its_values_back(tmp_path):
     """The rig's own Table (three laws × MAX, ISE, ITAE, 1 s) at γ4 = 2000 N, γ6 = 3000 N·s/m; calibrated
     from γ4 × 1.6 and γ6 × 0.6: both come back within 3 % and within two of their reported standard

@@ -115,6 +115,7 @@ def test_a_new_sensor_set_on_the_rig(toy):
         RigConfig(sensors="nope")
 
 
+@pytest.mark.slow  # 37 s on the 2-core AVX2 machine: out of CI for the suite's time (passed in the full suite at a94f616)
 def test_a_fourth_controller_through_the_tuner(toy, tmp_path):
     """Two tuner steps on the toy law: the validation cost must not rise and the gains must move."""
     from phajax.case import LoadedCase

@@ -21,7 +21,8 @@ def _ise_of_log_gains(lc):
     return f
 
 
-@pytest.mark.parametrize("controller", ["spc", "rnc", "bdc"])
+# rnc and bdc: 45 s and 38 s on the 2-core AVX2 machine, out of CI for the suite's time (passed in the full suite at a94f616)
+@pytest.mark.parametrize("controller", ["spc", pytest.param("rnc", marks=pytest.mark.slow), pytest.param("bdc", marks=pytest.mark.slow)])
 def test_check_grads_of_ise_wrt_each_laws_gains_short_horizon(controller):
     # forward and reverse mode against central differences in every gain direction (check_grads
     # also compares directional derivatives, so a gain the law ignored would show as a mismatch
@@ -54,7 +55,8 @@ def _metrics_and_trajectory_objective(lc, adjoint, checkpoint):
     return f
 
 
-@pytest.mark.parametrize("controller", ["spc", "bdc", pytest.param("rnc", marks=pytest.mark.slow)])
+# bdc: 76 s on the 2-core AVX2 machine, out of CI for the suite's time (passed in the full suite at a94f616)
+@pytest.mark.parametrize("controller", ["spc", pytest.param("bdc", marks=pytest.mark.slow), pytest.param("rnc", marks=pytest.mark.slow)])
 def test_fused_adjoint_agrees_with_forward_mode_central_differences_and_jax_remat(controller):
     # the fused discrete adjoint (phajax.skeleton.fused_scan) is an independent implementation of
     # reverse mode: it must equal forward mode to 1e-8 relative and central differences, and (with
@@ -79,6 +81,7 @@ def test_fused_adjoint_agrees_with_forward_mode_central_differences_and_jax_rema
                                rtol=1e-13)
 
 
+@pytest.mark.slow  # 99 s on the 2-core AVX2 machine: out of CI for the suite's time (passed in the full suite at a94f616)
 def test_fused_adjoint_under_vmap_with_shared_gains_matches_a_loop_over_plants():
     # gains shared by the batch (in_axes None), plant mass batched: the adjoint's cotangent for the
     # shared gains is the sum over plants, as a Python loop of single-plant gradients gives

@@ -189,6 +189,7 @@ def test_resume_after_an_interruption_gives_the_same_summary(tmp_path, monkeypat
         assert np.array_equal(za[k], zb[k]), k
 
 
+@pytest.mark.slow  # 84 s on the 2-core AVX2 machine: out of CI for the suite's time (passed in the full suite at a94f616)
 def test_resume_after_the_seed_or_case_changed_uses_no_stale_chunk(tmp_path, monkeypatch):
     """An interrupted run leaves chunks; resuming with another seed or another case must give
     what a fresh run with those settings gives, not reuse the stale chunks. (With the random
@@ -253,6 +254,7 @@ def _run_cli(args, env_extra=None, timeout=600):
                           env=env, timeout=timeout, cwd=ROOT)
 
 
+@pytest.mark.slow  # 102 s on the 2-core AVX2 machine: out of CI for the suite's time (passed in the full suite at a94f616)
 def test_two_devices_give_identical_results(tmp_path):
     case = _case_file(tmp_path)
     outs = {}
@@ -339,6 +341,7 @@ def test_the_robustness_study_runs_the_shipped_uncertain_case():
         assert (d.kind, d.a, d.b) == ("uniform", 0.7 * float(g), 1.3 * float(g))
 
 
+@pytest.mark.slow  # 25 s on the 2-core AVX2 machine: out of CI for the suite's time (passed in the full suite at a94f616)
 def test_montecarlo_runs_a_rig_case_and_replays_one_sample_bit_identically(tmp_path):
     """A [rig] case through `phajax montecarlo` (per-sample noise keys) and `simulate --sample`."""
     import json

@@ -15,6 +15,7 @@ def _figures_written(r, tmp_path):
     json.dumps(jsonable(r), allow_nan=False)  # what the CLI writes as results.json
 
 
+@pytest.mark.slow  # 38 s on the 2-core AVX2 machine: out of CI for the suite's time (passed in the full suite at a94f616)
 def test_sensitivities_forward_mode_matches_finite_differences(tmp_path):
     from experiments.notebooks import sensitivities as nb
 
@@ -38,6 +39,7 @@ def test_sensitivities_forward_mode_matches_finite_differences(tmp_path):
     assert "k1" in prof and -1.1 < prof["k1"]["c_vs_e1"] < -0.9 and prof["k1"]["unexplained"] < 0.1
 
 
+@pytest.mark.slow  # 57 s on the 2-core AVX2 machine: out of CI for the suite's time (passed in the full suite at a94f616)
 def test_stability_conditions_theorem1_fails_where_the_loop_is_stable(tmp_path):
     from experiments.notebooks import stability_conditions as nb
 
@@ -97,6 +99,7 @@ def test_time_scales_reduced_model_closes_in_as_beta_grows(tmp_path):
     assert k2[-1]["k2_factor"] > k2[0]["k2_factor"] and k2[-1]["max_abs_diff_e1_mm"] < 0.2 * k2[0]["max_abs_diff_e1_mm"]
 
 
+@pytest.mark.slow  # 42 s on the 2-core AVX2 machine: out of CI for the suite's time (passed in the full suite at a94f616)
 def test_remark6_gradient_signs_match_the_sweeps(tmp_path):
     from experiments.notebooks import remark6 as nb
 

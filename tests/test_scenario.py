@@ -156,6 +156,7 @@ def test_the_solver_returns_a_point_feasible_when_resimulated(setup, solver):
     assert not np.any(np.asarray(m.barrier_breached)) and np.all(np.asarray(m.finite))
 
 
+@pytest.mark.slow  # 67 s on the 2-core AVX2 machine: out of CI for the suite's time (passed in the full suite at a94f616)
 def test_phase_one_turns_an_infeasible_start_feasible(setup):
     lc, spec, ev, theta0, plants = setup
     ratio0, _ = resimulate(lc, ev, theta0, plants)
@@ -216,6 +217,7 @@ def test_resume_after_a_round_ends_in_the_same_gains(setup, tmp_path):
         sc.tune(lc.case, PARAM, CFG, spec, theta0, settings=s, checkpoint=ck, resume=True, meta={"m": 2}, log=None)
 
 
+@pytest.mark.slow  # 156 s on the 2-core AVX2 machine: out of CI for the suite's time (passed in the full suite at a94f616)
 def test_a_round_whose_result_leaves_a_constraint_at_a_quarter_step_is_solved_again_at_that_step(setup):
     """The step follows the candidate (issue 12): u_max is put between the paper gains' peak drive at dt
     and at dt/4, so the start is feasible at the run's step and past u_max / (1 - margin) at a quarter
@@ -318,6 +320,7 @@ def test_a_bad_setting_is_refused_naming_the_key(kw, key):
         sc.Settings(**kw)
 
 
+@pytest.mark.slow  # 43 s on the 2-core AVX2 machine: out of CI for the suite's time (passed in the full suite at a94f616)
 def test_the_worst_plant_search_climbs_inside_the_box_and_matches_a_resimulation(setup):
     """Gradient ascent on the plant parameters raises the plants' largest constraint, stays inside the
     uncertainty box, and the value it reports is the evaluator's own at the point it returns."""

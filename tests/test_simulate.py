@@ -57,6 +57,7 @@ def test_agrees_with_solve_ivp_radau_on_independent_rhs(controller):
     np.testing.assert_allclose(np.asarray(res.trajectory.x3), sol.y[2], rtol=0, atol=1e-6 * np.max(np.abs(sol.y[2])))
 
 
+@pytest.mark.slow  # 31 s on the 2-core AVX2 machine: out of CI for the suite's time (passed in the full suite at a94f616)
 def test_jit_equals_no_jit():
     lc = paper_case("bdc", T=0.01, window=[0.0, 0.01])
     r1 = simulate(lc.case, lc.config)

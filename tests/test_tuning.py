@@ -57,7 +57,9 @@ def _problem(grad):
     return pr, th
 
 
-@pytest.mark.parametrize("grad", ["rev", "fwd"])
+# rev: 55 s on the 2-core AVX2 machine, out of CI for the suite's time (passed in the full suite at a94f616);
+# the fused adjoint's own agreement test (tests/test_gradients.py) stays in CI
+@pytest.mark.parametrize("grad", [pytest.param("rev", marks=pytest.mark.slow), "fwd"])
 def test_gradient_agrees_with_central_finite_differences(grad):
     pr, th = _problem(grad)
     (val, _), g = pr.value_and_grad(th)
@@ -92,6 +94,7 @@ def test_auto_gradient_picks_by_the_measured_cost_table():
     assert Settings().grad == "auto"
 
 
+@pytest.mark.slow  # 49 s on the 2-core AVX2 machine: out of CI for the suite's time (passed in the full suite at a94f616)
 def test_a_breached_candidate_gets_a_finite_cost_and_gradient():
     lc = parse({**SHORT, "controller": {"kind": "spc"}, "initial": {"v": 0.01}})
     p = Parameterisation("spc")
@@ -114,6 +117,7 @@ class _Count:
         self.n[(pr.role, kind)] = self.n.get((pr.role, kind), 0) + 1
 
 
+@pytest.mark.slow  # 48 s on the 2-core AVX2 machine: out of CI for the suite's time (passed in the full suite at a94f616)
 def test_tuner_lowers_the_cost_and_never_accepts_a_breach(tmp_path):
     lc = parse({**SHORT, "controller": {"kind": "spc"}})
     s = Settings(steps=4, samples=2, val_samples=2, val_every=2, lr=0.1)
@@ -147,6 +151,7 @@ def test_a_step_whose_every_candidate_breaches_ends_the_run(tmp_path):
     assert "val_cost" in last and r["best_step"] == 0  # the last iterate (the start) is validated
 
 
+@pytest.mark.slow  # 47 s on the 2-core AVX2 machine: out of CI for the suite's time (passed in the full suite at a94f616)
 def test_resume_after_a_kill_ends_in_the_same_gains(tmp_path, monkeypatch):
     lc = parse({**SHORT, "sim": {"T": 0.1, "window": [0.0, 0.1]}, "controller": {"kind": "spc"}})
     s = Settings(steps=3, samples=2, val_samples=2, val_every=1, lr=0.1)
@@ -264,6 +269,7 @@ def test_rig_gradient_agrees_with_central_finite_differences(tmp_path):
         assert abs(float(g[i]) - fd) <= 1e-4 * max(1e-3, abs(fd)), (i, float(g[i]), fd)
 
 
+@pytest.mark.slow  # 42 s on the 2-core AVX2 machine: out of CI for the suite's time (passed in the full suite at a94f616)
 def test_cli_tunes_on_the_rig_and_refuses_reverse_mode(tmp_path):
     case = _rig_case(tmp_path, "[tuning]\nsteps = 2\nsamples = 2\nval_samples = 2\nval_every = 1\n")
     out = tmp_path / "t"

@@ -131,6 +131,7 @@ def test_grad_ratio_times_the_cost_and_the_gradient_each():
     assert 2.0 < t["ratio"] < 4.0 and t["plants"] == 2
 
 
+@pytest.mark.slow  # 38 s on the 2-core AVX2 machine: out of CI for the suite's time (passed in the full suite at a94f616)
 def test_fd_check_agrees_on_a_short_horizon(tiny):
     _, _, pr, th, _ = tiny
     h = fd_check(pr, th + 0.3)
