@@ -143,6 +143,7 @@ def test_tuning_tail_probes_breach_runs_and_tail_step(tmp_path):
     assert jnp.isfinite(out["fwd_grad_norm"])
 
 
+@pytest.mark.slow  # 28 s on the 2-core AVX2 machine: out of CI for the suite's time (passed in the full suite at a94f616)
 def test_batch_shape_short_is_bit_identical_where_nothing_is_chaotic():
     """experiments/batch_shape.py on 0.2 s: one batch of 16 and two of 8 give the same bits."""
     from experiments import batch_shape
@@ -299,6 +300,7 @@ def test_stiffness_along_run_starts_at_an_independent_eigenanalysis_of_the_initi
     assert json.loads((tmp_path / "s.json").read_text()) == json.loads(json.dumps(json_safe(out)))
 
 
+@pytest.mark.slow  # 123 s on the 2-core AVX2 machine: out of CI for the suite's time (passed in the full suite at a94f616)
 def test_step_recheck_reproduces_the_check_a_tune_run_recorded(tmp_path):
     """The script rebuilds the checked plants (the final scenario set and the most active pool plants)
     from history.json alone: its check equals the run's own, number for number."""
@@ -356,3 +358,28 @@ def test_rk4_amplification_is_what_one_rk4_step_does_to_an_oscillating_mode():
         assert np.linalg.norm(x1) == pytest.approx(abs(rk4_amplification(complex(a, b) * dt)), rel=1e-12)
     z = complex(45.0, 3368.0) * 2.5e-4  # the seed-2028 mode of docs/scenario_tuning.md: RK4 grows it less
     assert abs(rk4_amplification(z)) < abs(np.exp(z))
+
+
+def test_roughness_auc_is_the_rank_probability():
+    from experiments.roughness import auc
+
+    s = np.array([0.9, 0.8, 0.3, 0.3, 0.1])
+    lab = np.array([True, False, True, False, False])
+    # pairs (pos, neg): 0.9 beats all 3; 0.3 beats 0.1, ties 0.3, loses to 0.8 -> (3 + 1.5) / 6
+    assert auc(s, lab) == pytest.approx(4.5 / 6)
+    assert auc(s, np.zeros(5, bool)) is None
+
+
+@pytest.mark.slow  # a study's smoke run (about 40 s, mostly compiling): out of CI for the suite's time
+def test_roughness_short_run_tangent_equals_central_differences(tmp_path):
+    """On a short run nothing is chaotic: the tuner's forward-mode tangent of ln ISE agrees with central
+    differences on every plant and the nominal one, and no plant counts as rough."""
+    from experiments import roughness
+
+    out = tmp_path / "r.json"
+    res = roughness.main(["docs/scenario_tuning/paper_start_gains.toml", "--n", "3", "--T", "0.5", "--out", str(out)])
+    r = res["gains"][0]
+    assert r["finite"] == 3 and r["rough"] == 0
+    assert max(r["plants"]["mismatch"]) < 1e-4 and r["nominal"]["mismatch"] < 1e-4
+    assert min(r["plants"]["tangent_norm"]) > 0.1  # a real derivative, not a zero that trivially agrees
+    assert json.loads(out.read_text())["gains"][0]["rough"] == 0

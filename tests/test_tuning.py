@@ -286,6 +286,7 @@ def test_cli_tunes_on_the_rig_and_refuses_reverse_mode(tmp_path):
     assert not (tmp_path / "r").exists()
 
 
+@pytest.mark.slow  # 43 s on the 2-core AVX2 machine: out of CI for the suite's time (passed in the full suite at a94f616)
 def test_secant_gradient_is_central_differences_of_the_cost():
     pr, th = _problem("fwd")
     loaded = pr.loaded
@@ -369,6 +370,7 @@ def test_bad_scenario_tuning_input_names_the_key(table, key):
     assert key in str(err.value)
 
 
+@pytest.mark.slow  # 34 s on the 2-core AVX2 machine: out of CI for the suite's time (passed in the full suite at a94f616)
 def test_the_scenario_method_runs_on_a_rig_case_cost_only(tmp_path):
     """``method = "scenario"`` on a [rig] case: CMA-ES in both phases (the rig's tangents explode), no
     stiffness constraint (its controller is sampled; a non-zero one is refused), each plant its own
