@@ -77,7 +77,8 @@ def test_plant_unlike_the_model_agrees_with_radau_on_the_scalar_model(controller
     assert np.max(np.abs(e1_nominal - e1_ref)) > 100 * np.max(np.abs(e1 - e1_ref))
 
 
-@pytest.mark.parametrize("controller", ["spc", "rnc"])
+# rnc: 14 s on the 2-core AVX2 machine, out of CI for the suite's time (passed in the full suite at a94f616)
+@pytest.mark.parametrize("controller", ["spc", pytest.param("rnc", marks=pytest.mark.slow)])
 def test_jit_equals_no_jit(controller):
     lc = paper_case(controller, T=0.01, window=[0.0, 0.01])
     case = _other_plant(lc.case)
@@ -90,7 +91,8 @@ def test_jit_equals_no_jit(controller):
                                rtol=1e-11, atol=1e-15)
 
 
-@pytest.mark.parametrize("controller", ["rnc", "bdc"])
+# bdc: 16 s on the 2-core AVX2 machine, out of CI for the suite's time (passed in the full suite at a94f616)
+@pytest.mark.parametrize("controller", ["rnc", pytest.param("bdc", marks=pytest.mark.slow)])
 def test_vmap_over_plants_equals_a_loop(controller):
     lc = paper_case(controller, T=0.3, window=[0.0, 0.3])
     cases = [lc.case, _other_plant(lc.case),

@@ -57,6 +57,7 @@ def test_jacobian_matches_central_differences(setup):
             np.testing.assert_allclose(an, fd, rtol=2e-3, atol=1e-6 * max(1.0, np.abs(fd).max()))
 
 
+@pytest.mark.slow  # 25 s on the 2-core AVX2 machine (the floor is off by default): out of CI for the suite's time (passed in the full suite at a94f616)
 def test_the_measure_adds_the_resolution_floor_and_its_jacobian_shrinks_below_it(setup):
     # F's per-plant term is log(ISE + resolution²·window) in mm²·s: with resolution 0 it is log ISE;
     # the Jacobian of the floored term is ISE/(ISE + floor) times that of log ISE

@@ -21,7 +21,8 @@ def _e1(loaded, **cfg):
     return np.asarray(r.trajectory.signals.e1), r
 
 
-@pytest.mark.parametrize("controller", CONTROLLERS)
+# rnc, bdc: 19 s and 18 s on the 2-core AVX2 machine, out of CI for the suite's time (passed in the full suite at a94f616)
+@pytest.mark.parametrize("controller", ["spc", pytest.param("rnc", marks=pytest.mark.slow), pytest.param("bdc", marks=pytest.mark.slow)])
 def test_rk4_is_fourth_order(controller):
     lc = paper_case(controller, T=0.5)
     sols = {n: _e1(lc, dt=1e-3 / n)[0] for n in (4, 8, 16, 128)}
