@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import tomllib
 from pathlib import Path
 
@@ -32,6 +33,7 @@ import numpy as np
 
 import phajax
 from phajax import uncertainty as unc
+from experiments.cliff_indicator import roc
 from tuning import scenario as sc
 from tuning.parameterisation import Parameterisation
 
@@ -41,13 +43,10 @@ STEP_MOVED = 0.01  # |Δ ln ISE| at a quarter step above which a plant's ISE has
 
 
 def auc(score: np.ndarray, label: np.ndarray) -> float | None:
-    """Probability that a random positive outranks a random negative (ties count one half); None if
-    one class is empty."""
-    pos, neg = score[label], score[~label]
-    if pos.size == 0 or neg.size == 0:
-        return None
-    greater = (pos[:, None] > neg[None, :]).sum() + 0.5 * (pos[:, None] == neg[None, :]).sum()
-    return float(greater / (pos.size * neg.size))
+    """Probability that a random positive outranks a random negative (ties count one half), by the
+    cliff-indicator study's ROC; None if one class is empty."""
+    a = roc(score, label)[2]
+    return None if math.isnan(a) else a
 
 
 def per_plant(ev, ev_fine, theta, plants: dict, eps: float) -> dict:
