@@ -580,6 +580,8 @@ def _print_heldout(res, s, loaded, say=print):
             ("max peak |e1| [mm]", "max_peak_e1_mm", "{:.4g}")]
     if loaded.controller == "spc":
         rows.append(("max |s|/rho", "max_s_over_rho", "{:.4g}"))
+    if "max_burst_per_s" in h["tuned"] and "max_burst_per_s" in h["start"]:  # [tuning] bursts
+        rows.append(("max burst [1/s]", "max_burst_per_s", "{:.4g}"))
     say(f"held-out check on {n} unseen plants ([uncertainty] seed + {HELDOUT_OFFSET}, dt = {res.eval_dt:g} s):")
     say(f"{'':22s} {'start':>26s} {'tuned':>26s}")
     for label, k, fmt in rows:

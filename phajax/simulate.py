@@ -84,7 +84,10 @@ class SimConfig:
     checkpoint: samples per checkpointed segment for reverse-mode gradients (0: none; see
     :func:`checkpoint_segment` for a √N choice); adjoint: how reverse mode runs backward with
     checkpoints, ``"fused"`` (the discrete adjoint of :func:`phajax.skeleton.fused_scan`, default)
-    or ``"remat"`` (``jax.checkpoint`` segments, JAX's own scan transpose).
+    or ``"remat"`` (``jax.checkpoint`` segments, JAX's own scan transpose); bursts: carry a
+    renormalised forward tangent of the loop state from 1 s before the window and report in
+    ``Metrics.burst`` the smooth maximum over the window of its running finite-time Lyapunov exponent
+    [1/s] (:func:`burst_stats`; forward mode only, so not with ``checkpoint``).
     """
 
     T: float = 20.0
@@ -94,6 +97,7 @@ class SimConfig:
     observer: str = "derivative"
     checkpoint: int = 0  # samples per checkpointed segment for reverse-mode gradients (0: off)
     adjoint: str = "fused"  # with checkpoint > 0: "fused" discrete adjoint or "remat" (jax.checkpoint)
+    bursts: bool = False  # also measure the loop's transient expansion over the window (Metrics.burst)
 
     def __post_init__(self):
         for key in ("T", "dt", "sample_dt"):
@@ -114,6 +118,9 @@ class SimConfig:
             raise ValueError(f"sim.checkpoint = {self.checkpoint!r} must be 0 or divide the {self.n_samples} samples")
         if self.adjoint not in ADJOINTS:
             raise ValueError(f"sim.adjoint = {self.adjoint!r} is not known; allowed: {', '.join(ADJOINTS)}")
+        if self.bursts and self.checkpoint:
+            raise ValueError(f"sim.bursts = True carries a forward tangent; it cannot run with sim.checkpoint = "
+                             f"{self.checkpoint!r} (reverse mode): use checkpoint = 0")
         if self.observer not in OBSERVERS:
             raise ValueError(f"sim.observer = {self.observer!r} is not known; allowed: {', '.join(OBSERVERS)}")
 
@@ -233,6 +240,52 @@ class Carry(NamedTuple):
     x: jnp.ndarray  # LoopState, flattened
     # statistics
     stats: Stats
+    tangent: object = ()  # BurstState while the run carries its tangent (config.bursts), else ()
+
+
+# --- bursts: the loop's transient expansion, by a renormalised forward tangent of its state ---------
+
+BURST_TAU = 0.2  # [s] time constant of the running FTLE (a first-order filter of the per-sample log growth)
+BURST_BETA = 0.5  # [s] temperature of its smooth maximum over the window, (1/β)·log mean exp(β·rate)
+BURST_LEAD = 1.0  # [s] the tangent starts this long before the window (it aligns and the filter settles)
+
+
+class BurstState(NamedTuple):
+    v: jnp.ndarray  # the tangent, unit length in the scaled norm
+    rate: jnp.ndarray  # running FTLE [1/s]
+    peak: jnp.ndarray  # running max of the rate over the window (the smooth maximum's shift)
+    acc: jnp.ndarray  # Σ exp(β·(rate − peak)) over the window's samples
+    count: jnp.ndarray  # window samples so far
+
+
+def tangent_scale(case: Case, prep: Prepared, x0: jnp.ndarray) -> jnp.ndarray:
+    """Typical size of each component of the flat loop state, for the tangent's norm: position kb,
+    velocity 10·kb/s, pressure 1 MPa, the observer states at l1 and l2·ε times those (the cliff-indicator
+    study's scale, docs/cliff_indicator.md); 1 for any further (controller) state."""
+    v_s, p_s = 10.0 * case.kb, 1e6
+    sc = [case.kb, v_s, p_s, prep.l1 * v_s, prep.l2 * prep.model.eps * p_s]
+    n = x0.shape[0]
+    return jnp.stack([jnp.asarray(a, x0.dtype) * jnp.ones((), x0.dtype) for a in sc[:n]] + [jnp.ones((), x0.dtype)] * (n - len(sc)))
+
+
+def burst_stats(b: BurstState, x1, dv, ok, in_window, scale, sample_dt) -> BurstState:
+    """One sample's update: the tangent's log growth g over the interval, renormalised; the running
+    FTLE rate += (g/Ts − rate)·Ts/τ; inside the window, the streaming log-sum-exp of β·rate. A
+    non-finite or zero tangent keeps the old one and counts no growth."""
+    nv = jnp.linalg.norm(dv / scale)
+    good = ok & all_finite(dv) & (nv > 0)
+    g = jnp.where(good, jnp.log(jnp.where(good, nv, 1.0)), 0.0)
+    v = jnp.where(good, dv / jnp.where(good, nv, 1.0), b.v)
+    rate = b.rate + (g / sample_dt - b.rate) * (sample_dt / BURST_TAU)
+    z = BURST_BETA * rate
+    peak = jnp.where(in_window, jnp.maximum(b.peak, z), b.peak)
+    acc = jnp.where(in_window, b.acc * jnp.exp(b.peak - peak) + jnp.exp(z - peak), b.acc)
+    return BurstState(v, rate, peak, acc, b.count + in_window.astype(b.count.dtype))
+
+
+def burst_value(b: BurstState):
+    """The smooth maximum of the running FTLE over the window [1/s] (≥ its mean, ≤ its max)."""
+    return (b.peak + jnp.log(b.acc / b.count)) / BURST_BETA
 
 
 class Trajectory(NamedTuple):
@@ -300,25 +353,47 @@ def _simulate(case: Case, config: SimConfig, *, save: bool) -> Result:
             pick = lambda m: jax.tree.map(lambda a: jax.lax.dynamic_index_in_dim(a, 2 * j + m, keepdims=False), refs)  # noqa: E731
             return rk4_step(f, stage_t[0] + j.astype(dtype) * dt, x, dt, (pick(0), pick(1), pick(2)))
 
-        # integrate (first sub-step peeled: its stage-1 outputs are the sample at t = i·Ts)
+        def advance(x_i):
+            # integrate (first sub-step peeled: its stage-1 outputs are the sample at t = i·Ts)
+            x, sig = substep(jnp.asarray(0), x_i)
+            return jax.lax.fori_loop(1, n_sub, lambda j, xx: substep(j, xx)[0], x, unroll=unroll), sig
+
         x_i = c.x
-        x, sig = substep(jnp.asarray(0), x_i)
-        x = jax.lax.fori_loop(1, n_sub, lambda j, xx: substep(j, xx)[0], x, unroll=unroll)
+        if not isinstance(c.tangent, BurstState):
+            x, sig = advance(x_i)
+        else:  # the tangent rides along: one forward-mode pass through the same interval
+            x, dv, sig = jax.jvp(advance, (x_i,), (c.tangent.v,), has_aux=True)
         # check: a state that is non-finite or outside the model's domain is rejected
         ok = all_finite(x) & in_domain(prep.plant, unravel(x).plant.x1)
         x = hold_if_bad(ok, x, x_i)
+        tangent = c.tangent
+        if isinstance(tangent, BurstState):
+            tangent = burst_stats(tangent, x, dv, ok, (i >= window.i0) & (i < window.i1), scale, config.sample_dt)
         # record
         stats = record(c.stats, i, c.k.astype(dtype) * dt, sig, case.kb, ok, window)
         out = (unravel(x_i).plant, sig) if save else None
-        return Carry(c.k + config.n_sub, x, stats), out
+        return Carry(c.k + config.n_sub, x, stats, tangent), out
 
     carry0 = Carry(jnp.asarray(0), x0, start_stats(dtype))
-    carry, outs = scan(sample, carry0, config.n_samples, checkpoint=config.checkpoint, adjoint=config.adjoint)
+    if config.bursts:  # up to the tangent's start without it, then with it (two scans, one program)
+        scale = tangent_scale(case, prep, x0)
+        n_lead = max(0, window.i0 - round(BURST_LEAD / config.sample_dt))
+        zero = jnp.zeros((), dtype)
+        carry, outs_a = scan(sample, carry0, n_lead)
+        b0 = BurstState(scale / jnp.sqrt(scale.shape[0]), zero, jnp.asarray(-1e300, dtype), zero, zero)
+        carry, outs_b = scan(sample, carry._replace(tangent=b0), config.n_samples - n_lead)
+        outs = None if not save else jax.tree.map(lambda a, b: jnp.concatenate([a, b]), outs_a, outs_b)
+        burst = burst_value(carry.tangent)
+    else:
+        carry, outs = scan(sample, carry0, config.n_samples, checkpoint=config.checkpoint, adjoint=config.adjoint)
+        burst = None
     # the final instant t = T: outputs and checks without a further step
     t_end = carry.k.astype(dtype) * dt
     _, sig_end = f(t_end, carry.x)
     stats = record(carry.stats, jnp.asarray(config.n_samples), t_end, sig_end, case.kb, jnp.asarray(True), window)
     metrics = finish(stats, has_barrier=law.has_barrier, finite=stats.status.finite & all_finite(sig_end))
+    if burst is not None:
+        metrics = dataclasses.replace(metrics, burst=burst)
     if not save:
         return Result(None, metrics)
     plants, sigs = outs

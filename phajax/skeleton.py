@@ -200,6 +200,7 @@ class Metrics:
     max_s_over_rho: jnp.ndarray  # (0 without a barrier)
     finite: jnp.ndarray  # the state stayed finite and in the model's domain; if not, it was held
     has_barrier: bool = dataclasses.field(default=False, metadata=dict(static=True))
+    burst: jnp.ndarray = None  # smooth max of the running FTLE over the window [1/s]; only with SimConfig.bursts
 
     FIELDS = ("max_abs_e1", "ise", "itae", "max_abs_u", "peak_abs_e1", "effort", "soft_e1_ratio", "soft_s_ratio",
               "violated", "first_violation_s", "barrier_breached", "first_breach_s", "max_s_over_rho", "finite")

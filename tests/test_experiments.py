@@ -383,3 +383,31 @@ def test_roughness_short_run_tangent_equals_central_differences(tmp_path):
     assert max(r["plants"]["mismatch"]) < 1e-4 and r["nominal"]["mismatch"] < 1e-4
     assert min(r["plants"]["tangent_norm"]) > 0.1  # a real derivative, not a zero that trivially agrees
     assert json.loads(out.read_text())["gains"][0]["rough"] == 0
+
+
+@pytest.mark.slow  # a study's smoke run (about 70 s, mostly compiling): out of CI for the suite's time
+def test_roughness_ftle_short_run_reads_the_roughness_file_and_scores_every_plant(tmp_path):
+    """The burst study on a short roughness file: every plant (the pool's and the nominal one) gets the
+    four statistics, finite, and the simulator's own statistic equals a direct run on the nominal plant."""
+    import tomllib
+    from pathlib import Path
+
+    import jax.numpy as jnp
+
+    import phajax
+    from experiments import roughness, roughness_ftle
+
+    rfile = tmp_path / "r.json"
+    roughness.main(["docs/scenario_tuning/paper_start_gains.toml", "--n", "3", "--T", "0.5", "--out", str(rfile)])
+    res = roughness_ftle.main(["--roughness", str(rfile), "--out", str(tmp_path / "f.json")])
+    (row,) = res["gains"]
+    assert row["n"] == 4 and row["rough"] == 0
+    for k in roughness_ftle.STATS:
+        assert len(row["plants"][k]) == 4 and np.all(np.isfinite(row["plants"][k]))
+    lc = phajax.load_case(roughness_ftle.CASE)
+    g = tomllib.loads(Path("docs/scenario_tuning/paper_start_gains.toml").read_text())["controller"]
+    gains = type(lc.case.gains)(**{k: jnp.asarray(float(g[k])) for k in lc.case.gains._fields})
+    cfg = phajax.SimConfig(T=0.5, window=(0.4, 0.5), bursts=True)
+    direct = float(phajax.simulate(dataclasses.replace(lc.case, gains=gains), cfg, save=False).metrics.burst)
+    assert row["nominal"]["burst"] == pytest.approx(direct, rel=1e-6)
+    assert json.loads((tmp_path / "f.json").read_text())["n_per_set"] == 4

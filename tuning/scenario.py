@@ -81,6 +81,7 @@ SOLVERS = ("slsqp", "cma")
 JACOBIANS = ("exact", "fd")
 NONFINITE_H = 10.0  # a non-finite run's constraint value: flat, and worse than any finite breach (log ratio
 # 10 ≈ 2e4×; breached runs measured up to ~5), so no solver prefers a diverged run to a breached one
+BURST_SCALE = 20.0  # [1/s]: the bursts constraint's h = (burst − μ)/BURST_SCALE (h = 0.05: 1 1/s above μ)
 NONFINITE_LOGISE = 20.0  # a non-finite run's log(ISE in mm²·s)
 LSE_BETA = 20.0  # sharpness of the smooth maximum over eigenvalue magnitudes (in log space)
 CHAOS_EPS = 1e-9  # the step check's invisible plant change (relative, on the mass)
@@ -141,6 +142,8 @@ class Settings:
     nudges: int = 19  # the step check's chaos floor: invisible mass nudges (19: a joint rank test at 5 %; 0: none)
     ascent: int = 0  # worst-plant search: the most active pool plants ascended by gradient per round (0: off)
     ascent_steps: int = 4  # normalised gradient steps on the plant parameters (in the box's unit coordinates)
+    bursts: float | None = None  # μ [1/s]: the loop's burst statistic ≤ μ on every scenario (SimConfig.bursts:
+    # the smooth max over the window of a 0.2 s running FTLE; None, the default: off; docs/scenario_tuning.md, "Bursts as a constraint")
 
     def __post_init__(self):
         if self.measure not in MEASURES:
@@ -159,6 +162,8 @@ class Settings:
         for k in ("box", "step_box", "dt_tol", "sigma", "sigma_min", "sigma_phase2", "fd_step"):
             _finite(k, getattr(self, k), 0.0, low_open=True)
         _finite("slack", self.slack, 0.0, 1.0)
+        if self.bursts is not None:
+            _finite("bursts", self.bursts)
         _finite("ftol", self.ftol, 0.0, low_open=True)
         for k in ("samples", "pool", "rounds", "maxiter", "chunk", "popsize", "generations"):
             _positive_int(k, getattr(self, k))
@@ -248,7 +253,12 @@ class Evaluator:
         self.rig = isinstance(config, RigSetup)
         self.kb = case.kb
         self.e1_0 = case.x0.x1 - case.reference(jnp.asarray(0.0)).yd
-        sim = metrics_fn(SimConfig(), config) if self.rig else metrics_fn(config)
+        bursts = settings.bursts
+        if self.rig and bursts is not None:
+            raise CaseError(f"tuning.bursts = {bursts!r}: the burst statistic is measured by the simulation only "
+                            "(SimConfig.bursts); leave it out on a [rig] case")
+        sim = metrics_fn(SimConfig(), config) if self.rig else metrics_fn(
+            dataclasses.replace(config, bursts=True) if bursts is not None else config)
         lim = 1.0 - settings.margin
         kappa, dt = settings.stiffness, stiffness_dt or step_of(config)
         observer = config.config.observer if self.rig else config.observer
@@ -280,7 +290,11 @@ class Evaluator:
                 ratios.append(m.max_abs_u / settings.u_max)
             ratios = jnp.stack(ratios)
             ok = m.finite & jnp.isfinite(m.ise) & jnp.all(jnp.isfinite(ratios))
+            if bursts is not None:
+                ok = ok & jnp.isfinite(m.burst)
             h = jnp.where(ok, jnp.log(jnp.maximum(ratios, 1e-300)), NONFINITE_H)
+            if bursts is not None:  # not a ratio: the excess over μ in units of BURST_SCALE
+                h = jnp.concatenate([h, jnp.where(ok, (m.burst - bursts) / BURST_SCALE, NONFINITE_H)[None]])
             if floor > 0:
                 logise = jnp.where(ok, jnp.log(jnp.where(ok, m.ise * 1e6 + floor, 1.0)), NONFINITE_LOGISE)
             else:  # written as before the floor existed: the same expression compiles to the same bits
@@ -289,6 +303,7 @@ class Evaluator:
             aux = {**out, "ise": jnp.where(ok, m.ise, jnp.inf), "peak_e1": m.peak_abs_e1,
                    "s_ratio": m.max_s_over_rho if m.has_barrier else jnp.zeros(()), "lam_dt": lam * dt,
                    "max_abs_u": m.max_abs_u, "effort": m.effort,
+                   "burst": m.burst if bursts is not None else jnp.full((), jnp.nan),
                    "violated": m.violated | ~ok, "breached": (m.barrier_breached if m.has_barrier else m.violated) | ~ok,
                    "finite": ok}
             return out, aux
@@ -303,7 +318,8 @@ class Evaluator:
         from phajax.controllers import get
 
         names = ("e1",) + (("s",) if get(self.param.controller).has_barrier else ())
-        return names + (("stiffness",) if self.s.stiffness > 0 else ()) + (("effort",) if self.s.u_max > 0 else ())
+        return (names + (("stiffness",) if self.s.stiffness > 0 else ()) + (("effort",) if self.s.u_max > 0 else ())
+                + (("bursts",) if self.s.bursts is not None else ()))
 
     def _padded(self, values: dict, size: int | None = None):
         n = _n(values)
@@ -474,7 +490,8 @@ _EVALUATORS: dict = {}
 def evaluator(case, param: Parameterisation, config, settings: Settings, stiffness_dt: float | None = None) -> Evaluator:
     """A shared :class:`Evaluator` per (case, parameterisation, step, settings that shape it): compiled once."""
     stiffness_dt = stiffness_dt or step_of(config)
-    shape = (settings.margin, settings.constraint, settings.stiffness, settings.u_max, settings.resolution, stiffness_dt)
+    shape = (settings.margin, settings.constraint, settings.stiffness, settings.u_max, settings.resolution, stiffness_dt,
+             settings.bursts)
     run = (id(config.params), config.config, config.seed) if isinstance(config, RigSetup) else config
     key = (id(case), param.controller, repr(sorted(param.bounds.items())), run, shape)
     if key not in _EVALUATORS:
@@ -887,6 +904,8 @@ def summary(v: dict) -> dict:
            "max_s_over_rho": float(np.max(np.asarray(v["s_ratio"])[fin])) if fin.any() else float("nan"),
            "max_lam_dt": float(np.max(np.asarray(v["lam_dt"])[fin])) if fin.any() else float("nan"),
            "max_abs_u_V": float(np.max(np.asarray(v["max_abs_u"])[fin])) if fin.any() else float("nan")}
+    if "burst" in v and np.isfinite(np.asarray(v["burst"], float)[fin]).any():  # only with [tuning] bursts
+        out["max_burst_per_s"] = float(np.max(np.asarray(v["burst"], float)[fin]))
     if "effort" in v:  # Σu²·Ts over the window: what a law spends for its error (the Pareto plot's x)
         out["median_effort_V2s"] = float(np.median(np.asarray(v["effort"])[fin])) if fin.any() else float("nan")
     for k in ("violated", "breached"):

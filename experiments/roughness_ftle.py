@@ -1,0 +1,134 @@
+"""Is roughness chaos? The closed loop's Lyapunov exponent over the ISE window against the roughness study.
+
+``experiments.roughness`` found plants where the exact tangent of ln ISE does not describe the
+function at any optimiser's step (mismatch with central differences > 0.1), and that those are the
+plants whose ISE moves with the step. This script asks what they are: for the same gain sets and
+the same plants (read from its JSON), it integrates the closed loop at the case's step over the full
+20 s with a forward tangent of the state, renormalised every 1 ms (the cliff-indicator study's
+``indicator_run``), and takes the finite-time Lyapunov exponent (FTLE) over the ISE window
+[16 s, 20 s] and over [1 s, 20 s]. A loop that is chaotic on the window (FTLE > 0) amplifies any
+change, of θ, of the plant's last bit or of the step, without bound in relative terms, which is what
+the roughness study saw; a contracting loop (FTLE < 0) forgets it. Scores: AUC of each FTLE for the
+study's two labels (rough; ISE moved > 1 % at a quarter step), per gain set and pooled.
+
+    python -m experiments.roughness_ftle [--roughness docs/scenario_tuning/roughness.json] [--n 64] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import phajax
+from phajax import uncertainty as unc
+from experiments.cliff_indicator import BLOCK, indicator_run, with_gains
+from experiments.roughness import CASE, ROUGH, STEP_MOVED, auc
+from tuning import scenario as sc
+
+ROUGHNESS = "docs/scenario_tuning/roughness.json"
+BLOCK_S = BLOCK * 1e-3  # the indicator run keeps the log growth per 10 ms block
+BURN = 1.0  # [s] the start of the whole-run FTLE (the tangent aligns with the leading direction)
+# the indicator run's FTLE over the window and over [BURN, T], its largest 0.2 s trailing value in the window,
+# and the simulator's own statistic (SimConfig(bursts=True): the smooth max of a 0.2 s running FTLE)
+STATS = ("ftle_window", "ftle_run", "ftle_max_0p2s", "burst")
+
+
+def ftle_of(case_batch, axes, cfg, window) -> dict:
+    """Per plant: the FTLE over ``window`` (the ISE's) and over [BURN, T], and the largest 0.2 s running
+    FTLE in the window, from one vmapped indicator run at the case's step."""
+    run = jax.jit(jax.vmap(lambda c: indicator_run(c, T=cfg.T, dt=cfg.dt).log_growth, in_axes=(axes,)))
+    g = np.asarray(run(case_batch))  # (n, blocks)
+    t0, t1 = window
+    a, b = round(t0 / BLOCK_S), round(t1 / BLOCK_S)
+    burn = min(round(BURN / BLOCK_S), a)  # a short run (the tests'): from the window's start
+    w = min(round(0.2 / BLOCK_S), b - a)
+    cs = np.concatenate([np.zeros((g.shape[0], 1)), np.cumsum(g, axis=1)], axis=1)
+    trailing = (cs[:, a + w:b + 1] - cs[:, a:b + 1 - w]) / (w * BLOCK_S)
+    sim = jax.jit(jax.vmap(lambda c: phajax.simulate(c, dataclasses.replace(cfg, bursts=True), save=False).metrics.burst,
+                           in_axes=(axes,)))
+    return {"ftle_window": (cs[:, b] - cs[:, a]) / (t1 - t0), "ftle_run": (cs[:, -1] - cs[:, burn]) / (cfg.T - burn * BLOCK_S),
+            "ftle_max_0p2s": trailing.max(axis=1), "burst": np.asarray(sim(case_batch)),
+            "finite": np.all(np.isfinite(g), axis=1)}
+
+
+def run(roughness_file: str = ROUGHNESS, n: int | None = None) -> dict:
+    rough_res = json.loads(Path(roughness_file).read_text())
+    lc = phajax.load_case(CASE)
+    spec = unc.parse(lc.uncertainty, lc.case)
+    cfg = dataclasses.replace(lc.config, T=rough_res["T"], window=(0.8 * rough_res["T"], rough_res["T"]))
+    if not math.isclose(cfg.dt, rough_res["dt"]):
+        raise ValueError(f"{roughness_file}: dt = {rough_res['dt']} differs from the case's {cfg.dt}")
+    n = n or rough_res["gains"][0]["n"]
+    plants = sc.plant_values(spec, sc.POOL_OFFSET, np.arange(n))
+    plants = {k: v for k, v in plants.items() if not k.startswith("_")}
+    nominal = {k: np.array([unc.nominal_value(lc.case, k)]) for k in plants}
+    both = {k: np.r_[plants[k], nominal[k]] for k in plants}  # the n pool plants, then the nominal one
+    out, pooled = [], {k: [] for k in STATS + ("rough", "moved")}
+    for r in rough_res["gains"]:
+        gains = type(lc.case.gains)(**{k: jnp.asarray(float(v)) for k, v in r["gains"].items()})
+        c, axes = with_gains(lc.case, both, gains)
+        f = ftle_of(c, axes, cfg, cfg.window)
+        p = r["plants"]
+        mism = np.r_[np.asarray(p["mismatch"], float)[:n], r["nominal"]["mismatch"]]
+        moved_v = np.r_[np.asarray(p["step_change"], float)[:n], r["nominal"]["step_change"]]
+        ok = f["finite"] & np.isfinite(mism) & np.isfinite(moved_v)
+        rough, moved = mism > ROUGH, moved_v > STEP_MOVED
+        row = {"gains_file": r["gains_file"], "n": int(ok.sum()), "rough": int((rough & ok).sum()),
+               "moved": int((moved & ok).sum()),
+               "nominal": {k: float(f[k][-1]) for k in STATS}
+               | {"mismatch": float(mism[-1]), "step_change": float(moved_v[-1])}}
+        for k in STATS:
+            v = f[k][ok]
+            row[k] = {"auc_rough": auc(v, rough[ok]), "auc_moved": auc(v, moved[ok]),
+                      "median_rough": float(np.median(v[rough[ok]])) if rough[ok].any() else None,
+                      "median_smooth": float(np.median(v[~rough[ok]])) if (~rough[ok]).any() else None,
+                      "positive_rough": int((v[rough[ok]] > 0).sum()), "positive_smooth": int((v[~rough[ok]] > 0).sum())}
+            pooled[k].append(v)
+        pooled["rough"].append(rough[ok])
+        pooled["moved"].append(moved[ok])
+        row["plants"] = {k: np.asarray(f[k]).tolist() for k in STATS}
+        out.append(row)
+    lab = {k: np.concatenate(pooled[k]) for k in ("rough", "moved")}
+    summ = {}
+    for k in STATS:
+        v = np.concatenate(pooled[k])
+        summ[k] = {"auc_rough": auc(v, lab["rough"]), "auc_moved": auc(v, lab["moved"]),
+                   "rough_positive": int((v[lab["rough"]] > 0).sum()), "rough": int(lab["rough"].sum()),
+                   "smooth_positive": int((v[~lab["rough"]] > 0).sum()), "smooth": int((~lab["rough"]).sum()),
+                   "rough_range": [float(v[lab["rough"]].min()), float(v[lab["rough"]].max())] if lab["rough"].any() else None,
+                   "smooth_range": [float(v[~lab["rough"]].min()), float(v[~lab["rough"]].max())],
+                   # below the smallest value on a rough plant, every plant is smooth: how many smooth ones lie above it
+                   "smooth_at_or_above_least_rough": int((v[~lab["rough"]] >= v[lab["rough"]].min()).sum()) if lab["rough"].any() else None,
+                   "moved_below_least_rough": int((v[lab["moved"]] < v[lab["rough"]].min()).sum()) if lab["rough"].any() else None}
+    return {"roughness_file": roughness_file, "case": CASE, "T": cfg.T, "dt": cfg.dt, "window": list(cfg.window),
+            "n_per_set": n + 1, "gains": out, "pooled": summ}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--roughness", default=ROUGHNESS)
+    ap.add_argument("--n", type=int, default=None, help="pool plants per gain set (default: the roughness file's)")
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args(argv)
+    res = run(a.roughness, a.n)
+    for r in res["gains"]:
+        fw = r["ftle_window"]
+        print(f"{r['gains_file']}: rough {r['rough']}/{r['n']}; FTLE on the window: AUC rough {fw['auc_rough']}, "
+              f"median rough {fw['median_rough']}, smooth {fw['median_smooth']}; nominal {r['nominal']}")
+    for k, v in res["pooled"].items():
+        print(f"pooled {k}: {v}")
+    if a.out:
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.out).write_text(json.dumps(res, indent=1))
+    return res
+
+
+if __name__ == "__main__":
+    main()
