@@ -10,7 +10,7 @@ ISE by 1e-5 (docs/scenario_tuning.md, "Where the tangent does not describe the f
 is exact but describes a neighbourhood far smaller than any optimiser step. Beside it, each plant's
 ln ISE at a quarter of the step: is the roughness what makes the step check fail?
 
-    python -m experiments.roughness GAINS.toml|paper [GAINS.toml …] [--n 64] [--eps 1e-3] [--T 20] [--out FILE]
+    python -m experiments.roughness GAINS.toml|paper [GAINS.toml …] [--n 64] [--eps 1e-3] [--T 20] [--dt DT] [--out FILE]
 
 (``paper``: the case's own gains, the paper's.)
 
@@ -65,11 +65,11 @@ def per_plant(ev, ev_fine, theta, plants: dict, eps: float) -> dict:
             "ise_mm2s": np.exp(vals["logise"]), "finite": finite}
 
 
-def run(gains_files, n: int = 64, eps: float = 1e-3, T: float = 20.0) -> dict:
+def run(gains_files, n: int = 64, eps: float = 1e-3, T: float = 20.0, dt: float | None = None) -> dict:
     lc = phajax.load_case(CASE)
     spec = unc.parse(lc.uncertainty, lc.case)
     param = Parameterisation(lc.controller)
-    cfg = dataclasses.replace(lc.config, T=T, window=(0.8 * T, T))
+    cfg = dataclasses.replace(lc.config, T=T, window=(0.8 * T, T), dt=dt or lc.config.dt)
     s = dataclasses.replace(sc.Settings(), stiffness=0.0)
     ev = sc.evaluator(lc.case, param, cfg, s)
     ev_fine = sc.evaluator(lc.case, param, dataclasses.replace(cfg, dt=cfg.dt / 4), s)
@@ -111,9 +111,10 @@ def main(argv=None):
     ap.add_argument("--n", type=int, default=64)
     ap.add_argument("--eps", type=float, default=1e-3)
     ap.add_argument("--T", type=float, default=20.0)
+    ap.add_argument("--dt", type=float, default=None, help="the step (default: the case's; a result tuned at a refined step)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
-    res = run(a.gains, a.n, a.eps, a.T)
+    res = run(a.gains, a.n, a.eps, a.T, a.dt)
     for r in res["gains"]:
         nm = r["nominal"]
         print(f"{r['gains_file']}: rough {r['rough']}/{r['finite']}, ISE moved >1 % at dt/4 {r['moved_at_quarter_step']}, "

@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 from pathlib import Path
 
 import jax
@@ -37,16 +36,58 @@ BLOCK_S = BLOCK * 1e-3  # the indicator run keeps the log growth per 10 ms block
 BURN = 1.0  # [s] the start of the whole-run FTLE (the tangent aligns with the leading direction)
 # the indicator run's FTLE over the window and over [BURN, T], its largest 0.2 s trailing value in the window,
 # and the simulator's own statistic (SimConfig(bursts=True): the smooth max of a 0.2 s running FTLE)
-STATS = ("ftle_window", "ftle_run", "ftle_max_0p2s", "burst")
+STATS = ("ftle_window", "ftle_run", "ftle_max_0p2s", "burst", "restart_max")
+RESTART = 0.05  # [s] restart_max: the tangent restarts from the same direction every RESTART seconds in the window
+
+
+def restart_growth(case, states, t_starts, dt: float, sample_dt: float = 1e-3):
+    """Growth rate [1/s] of a tangent restarted at each of ``states`` (times ``t_starts``) from the scaled
+    all-ones direction and carried over RESTART seconds: log ‖Φ v0‖/‖v0‖ / RESTART per restart. Unlike the
+    renormalised tangent it cannot stay aligned with one slow mode, so a burst in any direction shows."""
+    from jax.flatten_util import ravel_pytree
+
+    from experiments.cliff_indicator import _loop_parts, rk4, state_scale
+
+    loop_rhs, initial_state, prepare, OBS = _loop_parts()
+    obs = OBS["derivative"]
+    prep = prepare(case)
+    x0_tree = initial_state(case, obs)
+    _, unravel = ravel_pytree(x0_tree)
+    scale = state_scale(case, x0_tree)
+    n_sub, n_samp = max(1, round(sample_dt / dt)), round(RESTART / sample_dt)
+
+    def f(t, xv):
+        return ravel_pytree(loop_rhs(case, obs, t, unravel(xv), None, prep)[0])[0]
+
+    def flow(x, t0):
+        def one(i, xx):
+            ts = t0 + i.astype(xx.dtype) * sample_dt
+            return jax.lax.fori_loop(0, n_sub, lambda j, y: rk4(f, ts + j.astype(y.dtype) * dt, y, dt), xx)
+        return jax.lax.fori_loop(0, n_samp, one, x)
+
+    def growth(x, t0):
+        v0 = scale / jnp.linalg.norm(jnp.ones_like(scale))
+        _, v = jax.jvp(lambda xx: flow(xx, t0), (x,), (v0,))
+        return jnp.log(jnp.linalg.norm(v / scale) / jnp.linalg.norm(v0 / scale)) / RESTART
+
+    return jax.vmap(growth)(states, t_starts)
 
 
 def ftle_of(case_batch, axes, cfg, window) -> dict:
     """Per plant: the FTLE over ``window`` (the ISE's) and over [BURN, T], and the largest 0.2 s running
     FTLE in the window, from one vmapped indicator run at the case's step."""
-    run = jax.jit(jax.vmap(lambda c: indicator_run(c, T=cfg.T, dt=cfg.dt).log_growth, in_axes=(axes,)))
-    g = np.asarray(run(case_batch))  # (n, blocks)
     t0, t1 = window
     a, b = round(t0 / BLOCK_S), round(t1 / BLOCK_S)
+    every = round(RESTART / BLOCK_S)
+    starts = np.arange(a, b - every + 1, every)  # the restarts' blocks, inside the window
+
+    def one(c):
+        ind = indicator_run(c, T=cfg.T, dt=cfg.dt)
+        return ind.log_growth, jnp.max(restart_growth(c, ind.states[starts], jnp.asarray(starts * BLOCK_S), cfg.dt))
+
+    run = jax.jit(jax.vmap(one, in_axes=(axes,)))
+    g, rmax = run(case_batch)
+    g = np.asarray(g)  # (n, blocks)
     burn = min(round(BURN / BLOCK_S), a)  # a short run (the tests'): from the window's start
     w = min(round(0.2 / BLOCK_S), b - a)
     cs = np.concatenate([np.zeros((g.shape[0], 1)), np.cumsum(g, axis=1)], axis=1)
@@ -54,7 +95,7 @@ def ftle_of(case_batch, axes, cfg, window) -> dict:
     sim = jax.jit(jax.vmap(lambda c: phajax.simulate(c, dataclasses.replace(cfg, bursts=True), save=False).metrics.burst,
                            in_axes=(axes,)))
     return {"ftle_window": (cs[:, b] - cs[:, a]) / (t1 - t0), "ftle_run": (cs[:, -1] - cs[:, burn]) / (cfg.T - burn * BLOCK_S),
-            "ftle_max_0p2s": trailing.max(axis=1), "burst": np.asarray(sim(case_batch)),
+            "ftle_max_0p2s": trailing.max(axis=1), "burst": np.asarray(sim(case_batch)), "restart_max": np.asarray(rmax),
             "finite": np.all(np.isfinite(g), axis=1)}
 
 
@@ -62,9 +103,8 @@ def run(roughness_file: str = ROUGHNESS, n: int | None = None) -> dict:
     rough_res = json.loads(Path(roughness_file).read_text())
     lc = phajax.load_case(CASE)
     spec = unc.parse(lc.uncertainty, lc.case)
-    cfg = dataclasses.replace(lc.config, T=rough_res["T"], window=(0.8 * rough_res["T"], rough_res["T"]))
-    if not math.isclose(cfg.dt, rough_res["dt"]):
-        raise ValueError(f"{roughness_file}: dt = {rough_res['dt']} differs from the case's {cfg.dt}")
+    # the roughness file's horizon and step (a result tuned at a refined step is judged there)
+    cfg = dataclasses.replace(lc.config, T=rough_res["T"], window=(0.8 * rough_res["T"], rough_res["T"]), dt=rough_res["dt"])
     n = n or rough_res["gains"][0]["n"]
     plants = sc.plant_values(spec, sc.POOL_OFFSET, np.arange(n))
     plants = {k: v for k, v in plants.items() if not k.startswith("_")}
@@ -103,7 +143,7 @@ def run(roughness_file: str = ROUGHNESS, n: int | None = None) -> dict:
                    "rough_positive": int((v[lab["rough"]] > 0).sum()), "rough": int(lab["rough"].sum()),
                    "smooth_positive": int((v[~lab["rough"]] > 0).sum()), "smooth": int((~lab["rough"]).sum()),
                    "rough_range": [float(v[lab["rough"]].min()), float(v[lab["rough"]].max())] if lab["rough"].any() else None,
-                   "smooth_range": [float(v[~lab["rough"]].min()), float(v[~lab["rough"]].max())],
+                   "smooth_range": [float(v[~lab["rough"]].min()), float(v[~lab["rough"]].max())] if (~lab["rough"]).any() else None,
                    # below the smallest value on a rough plant, every plant is smooth: how many smooth ones lie above it
                    "smooth_at_or_above_least_rough": int((v[~lab["rough"]] >= v[lab["rough"]].min()).sum()) if lab["rough"].any() else None,
                    "moved_below_least_rough": int((v[lab["moved"]] < v[lab["rough"]].min()).sum()) if lab["rough"].any() else None}

@@ -87,6 +87,7 @@ def test_a_bad_bursts_limit_is_refused_naming_the_key(value):
         sc.Settings(bursts=value)
 
 
+@pytest.mark.slow  # 36 s on the 2-core AVX2 machine, for an option measured defeated (docs/scenario_tuning.md): out of CI (passed at this commit)
 def test_the_bursts_constraint_and_its_jacobian_on_contracting_plants(lc):
     """The constraint's row of the tuner's Jacobian against central differences, on plants whose loop
     contracts over the window (burst < 0: where the statistic is smooth)."""
