@@ -268,7 +268,7 @@ def tangent_scale(case: Case, prep: Prepared, x0: jnp.ndarray) -> jnp.ndarray:
     return jnp.stack([jnp.asarray(a, x0.dtype) * jnp.ones((), x0.dtype) for a in sc[:n]] + [jnp.ones((), x0.dtype)] * (n - len(sc)))
 
 
-def burst_stats(b: BurstState, x1, dv, ok, in_window, scale, sample_dt) -> BurstState:
+def burst_stats(b: BurstState, dv, ok, in_window, scale, sample_dt) -> BurstState:
     """One sample's update: the tangent's log growth g over the interval, renormalised; the running
     FTLE rate += (g/Ts − rate)·Ts/τ; inside the window, the streaming log-sum-exp of β·rate. A
     non-finite or zero tangent keeps the old one and counts no growth."""
@@ -368,7 +368,7 @@ def _simulate(case: Case, config: SimConfig, *, save: bool) -> Result:
         x = hold_if_bad(ok, x, x_i)
         tangent = c.tangent
         if isinstance(tangent, BurstState):
-            tangent = burst_stats(tangent, x, dv, ok, (i >= window.i0) & (i < window.i1), scale, config.sample_dt)
+            tangent = burst_stats(tangent, dv, ok, (i >= window.i0) & (i < window.i1), scale, config.sample_dt)
         # record
         stats = record(c.stats, i, c.k.astype(dtype) * dt, sig, case.kb, ok, window)
         out = (unravel(x_i).plant, sig) if save else None
