@@ -27,6 +27,7 @@ import numpy as np
 
 import phajax
 from phajax import uncertainty as unc
+from phajax.io import write_json
 from experiments.cliff_indicator import BLOCK, indicator_run, with_gains
 from experiments.roughness import CASE, ROUGH, STEP_MOVED, auc
 from tuning import scenario as sc
@@ -164,9 +165,8 @@ def main(argv=None):
               f"median rough {fw['median_rough']}, smooth {fw['median_smooth']}; nominal {r['nominal']}")
     for k, v in res["pooled"].items():
         print(f"pooled {k}: {v}")
-    if a.out:
-        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(json.dumps(res, indent=1))
+    if a.out:  # atomic, NaN as null (a plant without a finite label)
+        write_json(a.out, res)
     return res
 
 
