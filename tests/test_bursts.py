@@ -1,7 +1,7 @@
 """The burst statistic (SimConfig(bursts=True), Metrics.burst) and the scenario tuner's bursts constraint.
 
 The statistic is the smooth maximum over the window of a running finite-time Lyapunov exponent of the
-closed loop (docs/scenario_tuning.md, "Bursts as a constraint"). Checked against the cliff-indicator
+closed loop (docs/scenario_tuning.md, "Roughness is bursts, and a constraint on them"). Checked against the cliff-indicator
 study's own loop and tangent scan (an independent implementation), and its θ-Jacobian in the tuner
 against central differences.
 """
