@@ -29,6 +29,9 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent.parent
+# the worker runs as a script, not with -m from HERE: -m would put HERE first on sys.path, and HERE's
+# phajax would then shadow the variant's tree (it did, until this was found: every tree A/B before ran HERE's code)
+WORKER = str(Path(__file__).resolve())
 
 
 def _load():
@@ -167,7 +170,7 @@ def main(argv=None):
             env["PYTHONPATH"] = tree + (":" + str(HERE) if tree != str(HERE) else "")
             save = tmp / f"{name}_{r}.npz"
             if flags is None:
-                cmd = [sys.executable, "-m", "benchmarks.bench_ab", "--worker", "numba", "--save", str(save)] + common
+                cmd = [sys.executable, WORKER, "--worker", "numba", "--save", str(save)] + common
             else:
                 toks = flags.split()
                 defaults = "+defaults" in toks
@@ -175,7 +178,7 @@ def main(argv=None):
                 flags = " ".join(t for t in toks if t != "+defaults" and not t.startswith("chunk="))
                 env["PHAJAX_XLA_DEFAULTS"] = "1" if defaults else "0"
                 env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={a.devices} {flags}".strip()
-                cmd = [sys.executable, "-m", "benchmarks.bench_ab", "--worker", "jax", "--save", str(save)] + common
+                cmd = [sys.executable, WORKER, "--worker", "jax", "--save", str(save)] + common
                 if chunk:
                     cmd += ["--chunk", chunk[0]]
             p = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=str(HERE))
@@ -183,6 +186,8 @@ def main(argv=None):
             if not line:
                 raise SystemExit(f"{name} failed:\n{p.stdout[-3000:]}\n{p.stderr[-3000:]}")
             o = json.loads(line[0][7:])
+            if flags is not None and not Path(o["phajax"]).resolve().is_relative_to(tree):
+                raise SystemExit(f"{name}: the worker imported {o['phajax']}, not the variant's tree {tree}")
             o.update(variant=name, round=r, load=_load())
             runs[name].append((o, save))
             res["rounds"].append(o)
