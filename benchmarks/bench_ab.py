@@ -41,7 +41,6 @@ def _load():
 
 def worker(a):
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
     import phajax

@@ -4,7 +4,9 @@
 
 Prints JSON: plant-steps per second (RK4 steps × plants / wall time) and compile times for
 one 20 s trajectory at the default dt, and for vmapped batches of plants (``save=False``), beside
-numba's one-trajectory loop on one core and its ``prange`` batch on all cores. Batches run a
+numba's one-trajectory loop on one core and its ``prange`` batch on all cores. Each batch is run
+twice: with every plant leaf batched (``jax``, the first measurement's setting) and as phajax itself
+batches plants, only the varied leaves (``jax_varied_leaves``, docs/performance.md). Batches run a
 shorter horizon (``--batch-T``) to bound the wall time; steps per second do not depend on it.
 Needs the ``bench`` extra (numba).
 """
@@ -28,6 +30,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from jax.sharding import NamedSharding, PartitionSpec  # noqa: E402
 
+import phajax  # noqa: E402
 from phajax.case import paper_case  # noqa: E402
 from phajax.simulate import simulate  # noqa: E402
 
@@ -123,6 +126,15 @@ def main():
         batch_s = jax.device_put(batch, shardings) if n % ndev == 0 else batch1
         jax.block_until_ready(run_b(batch_s))
         bt, m_s = _best(lambda: jax.block_until_ready(run_b(batch_s)), a.repeats)
+        # the same plants as phajax builds batches (phajax.batch, the Monte-Carlo runner, the tuner): only the
+        # varied leaves (m, β_e) batched, the rest shared, so what does not depend on the plant (the
+        # disturbance's sin(2π f t)) runs once per stage for the whole batch instead of once per plant
+        vb = phajax.batch(lcb.case, m=np.asarray(batch.plant.m), beta_e=np.asarray(batch.plant.beta_e))
+        run_v = jax.jit(jax.vmap(lambda c: simulate(c, cb, save=False).metrics, in_axes=(vb.in_axes,)))
+        shardings_v = jax.tree.map(lambda ax: shard if ax == 0 else repl, vb.in_axes, is_leaf=lambda x: x is None)
+        vb_s = jax.device_put(vb.case, shardings_v) if n % ndev == 0 else jax.device_put(vb.case, dev0)
+        jax.block_until_ready(run_v(vb_s))
+        vt, m_v = _best(lambda: jax.block_until_ready(run_v(vb_s)), a.repeats)
         P = np.stack([sm.pack(plant_i(batch, i), a.controller) for i in range(n)])
         X0 = np.stack([sm.initial_state(P[i], kind) for i in range(n)])
         nl.run_batch(X0[:2], P[:2], kind, cb.dt, cb.n_sub, cb.n_samples, i0, i1)  # compile
@@ -135,6 +147,10 @@ def main():
                              "threads": int(__import__("numba").get_num_threads())},
             "jax_over_numba_throughput": nbt / bt,
             "ise_max_rel_diff_vs_numba": float(np.max(np.abs(np.asarray(m_s.ise) - out[:, 1]) / np.abs(out[:, 1]))),
+            "jax_varied_leaves": {"wall_s": vt, "plant_steps_per_s": n * bsteps / vt,
+                                  "over_numba_throughput": nbt / vt,
+                                  "ise_max_rel_diff_vs_numba": float(np.max(np.abs(np.asarray(m_v.ise) - out[:, 1])
+                                                                            / np.abs(out[:, 1])))},
             # one device runs shape (n,), each of the sharded ones (n/devices,): XLA's code for the two
             # shapes may round differently (phajax.runner fixes the per-device shape instead)
             "sharded_vs_one_device_max_rel_diff": float(np.max(np.abs(np.asarray(m.ise) - np.asarray(m_s.ise))
