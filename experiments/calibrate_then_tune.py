@@ -21,7 +21,7 @@
    *uncalibrated*: ``phajax/cases/rig_case1_uncertain.toml`` as shipped (nominal values, ±30 %
    friction, τ_m = 1 ms).
 5. **Tune** SPC on each with the same small scenario budget (``BUDGET``; the rig study's
-   ``RIG_SETTINGS`` took 19 min) and read ``OUT/tune_*/gains.toml``.
+   ``RIG_SETTINGS`` took 19 min with a 250-plant pool, 13 min on both cores with 1,000) and read ``OUT/tune_*/gains.toml``.
 6. **Judge** the paper's, the uncalibrated-tuned and the calibrated-tuned gains on the true rig:
    nominal Case 1 over ``--repeats`` noise seeds (MAX, ISE, ITAE, runs outside kb), and on
    ``--plants`` plants drawn around the true rig (``OUT/true_rig_uncertain.toml``: ±``JUDGE_SPREAD``

@@ -1,7 +1,8 @@
 """SPC tuned by the scenario tuner on the virtual rig's Case 1 with plant uncertainty; Cases 2 and 3 unseen (issue 12).
 
-    python -m experiments.rig_scenario_tuning --out out/rig_scenario            # the measurement (≈ 20 min)
+    python -m experiments.rig_scenario_tuning --out out/rig_scenario            # the measurement (≈ 15 min on 2 cores)
     python -m experiments.rig_scenario_tuning --out out/rig_scenario_short --short   # tiny, for the tests
+    python -m experiments.rig_scenario_tuning --out out/rig_pool250 --pool 250 --rounds 2   # the first run's budget
 
 1. ``phajax tune phajax/cases/rig_case1_uncertain.toml --set tuning.method="scenario" …``: Case 1 on
    the virtual rig (sampled controller at 1 ms, 20 Hz filters, motor lag, encoder quantiser and
@@ -9,8 +10,9 @@
    plant values; each plant its own noise seed. On the rig the tuner is cost-only (CMA-ES in both
    phases: the rig's tangents explode, docs/rig.md) and has no stiffness constraint (its controller
    is sampled); the rest is the default problem (kb and the barrier with a 5 % margin, ≤ 10 V),
-   with a smaller budget than the simulation's default because a rig run costs about 0.1 s
-   (``RIG_SETTINGS``, below). Its own held-out check: 1,000 unseen plants of that uncertainty.
+   with a smaller budget per solve than the simulation's default because a rig run costs about 0.1 s
+   (``RIG_SETTINGS``, below; the pool is the simulation's 1,000 since a 250-plant pool left 3 breaches
+   in 10,000 held-out plants, docs/scenario_tuning.md). Its own held-out check: 1,000 unseen plants.
 2. The tuned gains and the paper's (Case 1's h1, h2 for both starts) on the nominal rig Cases 1, 2
    and 3 over ``--repeats`` noise seeds, as the paper's Tables 1–3 report them: MAX, ISE, ITAE and
    whether each run stays inside kb. Cases 2 (a spring load) and 3 are never seen by the tuner.
@@ -19,6 +21,11 @@ Writes ``results.json`` and ``results.md``; the tuner's own files are in ``OUT/t
 """
 
 from __future__ import annotations
+
+if __name__ == "__main__":  # one XLA host device per core (a count in XLA_FLAGS wins), before JAX starts
+    from phajax import xla_flags
+
+    xla_flags.host_devices()
 
 import argparse
 import json
@@ -34,7 +41,7 @@ from phajax.io import write_json, write_text
 from phajax.reproduce.rig import CASES, run_case
 
 CASE = case_file("rig_case1_uncertain")
-RIG_SETTINGS = {"method": '"scenario"', "samples": 8, "pool": 250, "heldout": 1000, "rounds": 2, "generations": 15,
+RIG_SETTINGS = {"method": '"scenario"', "samples": 8, "pool": 1000, "heldout": 1000, "rounds": 4, "generations": 15,
                 "maxiter": 15, "check_plants": 16}
 SHORT = {"method": '"scenario"', "samples": 2, "pool": 4, "heldout": 4, "rounds": 1, "generations": 2, "maxiter": 2,
          "popsize": 4, "chunk": 8, "check_plants": 2, "refine": 0, "nudges": 0}
@@ -89,12 +96,21 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", required=True)
     ap.add_argument("--short", action="store_true", help="a tiny run (0.3 s horizon) for the tests")
     ap.add_argument("--repeats", type=int, default=5, help="noise seeds per rig case in the nominal evaluation")
+    ap.add_argument("--pool", type=int, default=None,
+                    help=f"pool plants the cutting planes search (default {RIG_SETTINGS['pool']})")
+    ap.add_argument("--rounds", type=int, default=None, help=f"at most this many rounds (default {RIG_SETTINGS['rounds']})")
     a = ap.parse_args(argv)
+    settings = dict(SHORT if a.short else RIG_SETTINGS)
+    for key in ("pool", "rounds"):
+        if getattr(a, key) is not None:
+            if getattr(a, key) < 1:
+                ap.error(f"--{key} = {getattr(a, key)}: must be a whole number >= 1")
+            settings[key] = getattr(a, key)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     rc = phajax_main(["tune", str(CASE), "--out", str(out / "tune"), "--quiet",
-                      *_sets(SHORT if a.short else RIG_SETTINGS, a.short)])
+                      *_sets(settings, a.short)])
     if rc != 0:
         raise RuntimeError(f"phajax tune exited {rc}")
     tune_s = time.time() - t0
@@ -105,7 +121,7 @@ def main(argv=None) -> dict:
     repeats = 1 if a.short else a.repeats
     hist = json.loads((out / "tune" / "history.json").read_text())
     held = json.loads((out / "tune" / "heldout.json").read_text())
-    res = {"case": "rig_case1_uncertain", "settings": SHORT if a.short else RIG_SETTINGS, "tune_wall_s": tune_s,
+    res = {"case": "rig_case1_uncertain", "settings": settings, "tune_wall_s": tune_s,
            "sim_equivalents": hist["work"]["sim_equivalents"], "step_checks": hist["step_checks"],
            "tuned_gains": {k: float(ctl[k]) for k in cls._fields},
            "heldout": {"start": held["start"], "tuned": held["tuned"]},

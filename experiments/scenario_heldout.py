@@ -12,6 +12,11 @@ each plant with its own noise seed, and the step is the rig's plant sub-step): m
 
 from __future__ import annotations
 
+if __name__ == "__main__":  # one XLA host device per core (a count in XLA_FLAGS wins), before JAX starts:
+    from phajax import xla_flags  # the chunks are dealt to the devices, every value that of one device
+
+    xla_flags.host_devices()
+
 import argparse
 import dataclasses
 import json

@@ -158,15 +158,24 @@ def test_rig_scenario_tuning_short_tunes_on_the_rig_and_judges_on_all_three_case
     and the paper's and the tuned gains are both run on rig Cases 1-3."""
     from experiments import rig_scenario_tuning as rst
 
-    res = rst.main(["--out", str(tmp_path), "--short"])
+    res = rst.main(["--out", str(tmp_path), "--short", "--pool", "3"])
     hist = json.loads((tmp_path / "tune" / "history.json").read_text())
     assert hist["rig"] and hist["work"]["jac_plants"] == 0
+    assert res["settings"]["pool"] == 3 and hist["settings"]["pool"] == 3  # --pool reaches the tuner
     for which in ("paper", "tuned"):
         assert set(res["nominal"][which]) == {"case1", "case2", "case3"}
         for r in res["nominal"][which].values():
             assert r["finite_runs"] == r["repeats"] == 1 and r["ise_mm2s"] > 0
     assert res["nominal"]["paper"]["case2"]["ise_mm2s"] != res["nominal"]["tuned"]["case2"]["ise_mm2s"]
     assert (tmp_path / "results.md").read_text().count("(unseen)") == 4
+
+
+def test_rig_scenario_tuning_refuses_a_pool_of_zero_before_running(tmp_path):
+    from experiments import rig_scenario_tuning as rst
+
+    with pytest.raises(SystemExit) as e:
+        rst.main(["--out", str(tmp_path / "x"), "--pool", "0"])
+    assert e.value.code == 2 and not (tmp_path / "x").exists()
 
 
 @pytest.mark.slow  # three short tunes (about 50 s): out of CI for the suite's time
