@@ -240,17 +240,14 @@ def state_scale(case, x0_tree):
     """Typical magnitude of each loop-state component, for the tangent's norm (SPC: x1, x2, x3, z1, z2).
 
     Position kb, velocity 10 kb/s, pressure 1 MPa; the observer states z1 = d̂1 − l1·x2 and
-    z2 = d̂2 − l2·ε·x3 at l1·(velocity scale) and l2·ε·(pressure scale).
+    z2 = d̂2 − l2·ε·x3 at l1·(velocity scale) and l2·ε·(pressure scale): the simulator's own
+    :func:`phajax.simulate.tangent_scale` (its burst statistic uses the same norm).
     """
+    from phajax.simulate import tangent_scale
+
     _, _, prepare, _ = _loop_parts()
-    prep = prepare(case)
-    kb = case.kb
-    v_s, p_s = 10.0 * kb, 1e6
-    eps = prep.model.eps
-    sc = [kb, v_s, p_s, prep.l1 * v_s, prep.l2 * eps * p_s]
     flat, _ = ravel_pytree(x0_tree)
-    n = flat.shape[0]
-    return jnp.stack([jnp.asarray(s, flat.dtype) * jnp.ones(()) for s in sc[:n]] + [jnp.ones(())] * (n - len(sc)))
+    return tangent_scale(case, prepare(case), flat)
 
 
 def frozen_jacobian(case, t, xv, observer: str = "derivative"):
