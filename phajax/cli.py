@@ -595,6 +595,9 @@ def _print_heldout(res, s, loaded, say=print):
         if k == "breached" and loaded.controller != "spc":
             continue
         say(f"{label + ' (95% CI)':22s} {count(h['start'], k):>26s} {count(h['tuned'], k):>26s}")
+    if "outside_constraints" in h["tuned"] and "outside_constraints" in h["start"]:  # margin, effort, stiffness too
+        say(f"{'outside constraints (95% CI)':22s} {count(h['start'], 'outside_constraints'):>26s} "
+            f"{count(h['tuned'], 'outside_constraints'):>26s}")
     say(f"{'non-finite runs':22s} {h['start']['nonfinite']:>26d} {h['tuned']['nonfinite']:>26d}")
     b = res.scenario_bound
     if b:

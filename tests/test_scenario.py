@@ -364,3 +364,18 @@ def test_the_jacobian_benchmark_runs_short_and_reports_its_ratios():
     for r in out["rows"]:
         assert r["ratio"] == pytest.approx(r["value_and_jacobian_s"] / r["value_s"])
         assert r["jacobian_over_value_7n"] == pytest.approx(r["value_and_jacobian_s"] / r["value_7n_s"])
+
+
+def test_the_summary_counts_plants_outside_the_tuners_own_constraints():
+    """A plant inside kb and the barrier but over the effort bound (its h > 0) or non-finite counts as
+    outside the constraints; one with every h ≤ 0 does not."""
+    v = {"ise": [1e-10, 2e-10, 3e-10, np.inf], "finite": [True, True, True, False],
+         "peak_e1": [1e-4] * 4, "s_ratio": [0.1] * 4, "lam_dt": [1.0] * 4, "max_abs_u": [2.0, 12.0, 2.0, 2.0],
+         "violated": [False, False, False, True], "breached": [False, False, False, True],
+         "h": [[-1.0, -0.5, -0.2], [-1.0, -0.5, 0.18], [-1.0, -0.5, 0.0], [5.0, 5.0, 5.0]]}
+    out = sc.summary(v)
+    assert out["outside_constraints"] == 2 and out["violated"] == 1 and out["breached"] == 1
+    lo, hi = out["outside_constraints_ci95"]
+    assert 0 < lo < 0.5 < hi <= 1
+    v.pop("h")
+    assert "outside_constraints" not in sc.summary(v)  # values without h (older files) as before

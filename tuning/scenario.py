@@ -893,7 +893,8 @@ def measure_jac_ratio(ev: Evaluator, theta, plants: dict, reps: int = 2) -> floa
 def summary(v: dict) -> dict:
     """Reported metrics of a set of plants: median / p99 ISE (mm²·s) over finite runs, the largest
     peak |e1| (mm) and |s|/ρ, kb violations and barrier breaches with their 95 % Clopper–Pearson
-    intervals, non-finite runs."""
+    intervals, non-finite runs; where the values carry the constraints ``h``, the plants outside the
+    tuner's own constraints (any h > 0, or non-finite), with their interval."""
     n = len(v["ise"])
     fin = np.asarray(v["finite"], bool)
     ise = np.asarray(v["ise"], float)[fin] * 1e6
@@ -908,8 +909,12 @@ def summary(v: dict) -> dict:
         out["max_burst_per_s"] = float(np.max(np.asarray(v["burst"], float)[fin]))
     if "effort" in v:  # Σu²·Ts over the window: what a law spends for its error (the Pareto plot's x)
         out["median_effort_V2s"] = float(np.median(np.asarray(v["effort"])[fin])) if fin.any() else float("nan")
-    for k in ("violated", "breached"):
-        c = int(np.sum(v[k]))
+    outside = {}
+    if "h" in v:  # the tuner's own constraints (kb and barrier with their margin, effort, stiffness): h > 0
+        h = np.asarray(v["h"], float).reshape(n, -1)
+        outside = {"outside_constraints": ~fin | np.any(h > 0, axis=1)}
+    for k, flags in (("violated", v["violated"]), ("breached", v["breached"]), *outside.items()):
+        c = int(np.sum(flags))
         out[k] = c
         out[f"{k}_ci95"] = list(clopper_pearson(c, n)) if n else [0.0, 1.0]
     return out
