@@ -373,8 +373,9 @@ def test_the_summary_counts_plants_outside_the_tuners_own_constraints():
          "peak_e1": [1e-4] * 4, "s_ratio": [0.1] * 4, "lam_dt": [1.0] * 4, "max_abs_u": [2.0, 12.0, 2.0, 2.0],
          "violated": [False, False, False, True], "breached": [False, False, False, True],
          "h": [[-1.0, -0.5, -0.2], [-1.0, -0.5, 0.18], [-1.0, -0.5, 0.0], [5.0, 5.0, 5.0]]}
-    out = sc.summary(v)
+    out = sc.summary(v, ("e1", "s", "effort"))
     assert out["outside_constraints"] == 2 and out["violated"] == 1 and out["breached"] == 1
+    assert out["outside_by"] == {"e1": 0, "s": 0, "effort": 1}  # finite plants only: the non-finite one is apart
     lo, hi = out["outside_constraints_ci95"]
     assert 0 < lo < 0.5 < hi <= 1
     v.pop("h")

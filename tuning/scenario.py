@@ -890,11 +890,12 @@ def measure_jac_ratio(ev: Evaluator, theta, plants: dict, reps: int = 2) -> floa
 # --- checks ------------------------------------------------------------------------------------------------
 
 
-def summary(v: dict) -> dict:
+def summary(v: dict, names: tuple | None = None) -> dict:
     """Reported metrics of a set of plants: median / p99 ISE (mm²·s) over finite runs, the largest
     peak |e1| (mm) and |s|/ρ, kb violations and barrier breaches with their 95 % Clopper–Pearson
     intervals, non-finite runs; where the values carry the constraints ``h``, the plants outside the
-    tuner's own constraints (any h > 0, or non-finite), with their interval."""
+    tuner's own constraints (any h > 0, or non-finite), with their interval, and with the constraints'
+    ``names`` the finite plants outside each one (``outside_by``)."""
     n = len(v["ise"])
     fin = np.asarray(v["finite"], bool)
     ise = np.asarray(v["ise"], float)[fin] * 1e6
@@ -913,6 +914,8 @@ def summary(v: dict) -> dict:
     if "h" in v:  # the tuner's own constraints (kb and barrier with their margin, effort, stiffness): h > 0
         h = np.asarray(v["h"], float).reshape(n, -1)
         outside = {"outside_constraints": ~fin | np.any(h > 0, axis=1)}
+        if names is not None and len(names) == h.shape[1]:
+            out["outside_by"] = {name: int(np.sum(fin & (h[:, i] > 0))) for i, name in enumerate(names)}
     for k, flags in (("violated", v["violated"]), ("breached", v["breached"]), *outside.items()):
         c = int(np.sum(flags))
         out[k] = c
@@ -1043,7 +1046,7 @@ def heldout(case, param, config, settings: Settings, thetas: dict, plants: dict,
     :class:`Evaluator`."""
     ev = evaluator(case, param, config, settings, stiffness_dt)
     started = {name: ev.pool_start(th, plants, settings.chunk) for name, th in thetas.items()}  # the devices share them
-    return {name: summary(pool_finish(h, progress)) for name, h in started.items()}
+    return {name: summary(pool_finish(h, progress), ev.constraint_names) for name, h in started.items()}
 
 
 # --- the loop -----------------------------------------------------------------------------------------------
