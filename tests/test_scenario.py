@@ -380,3 +380,19 @@ def test_the_summary_counts_plants_outside_the_tuners_own_constraints():
     assert 0 < lo < 0.5 < hi <= 1
     v.pop("h")
     assert "outside_constraints" not in sc.summary(v)  # values without h (older files) as before
+
+
+def test_heldout_counts_each_constraint_as_an_independent_run_does(setup):
+    """sc.heldout's outside_by against the soft ratios of an independent run of the same plants, with a
+    margin wide enough (0.96: ratios above 0.04, where this 0.2 s case's lie) that some plants are
+    outside and others inside."""
+    lc, spec, ev, theta0, _ = setup
+    plants = sc.plant_values(spec, sc.HELDOUT_OFFSET, np.arange(16))
+    s = sc.Settings(margin=0.96, stiffness=0.0)
+    lim = 1.0 - s.margin
+    out = sc.heldout(lc.case, PARAM, CFG, s, {"paper": theta0}, plants)["paper"]
+    _, m = resimulate(lc, ev, theta0, plants)
+    e1, sr = np.asarray(m.soft_e1_ratio), np.asarray(m.soft_s_ratio)
+    assert out["outside_by"]["e1"] == int(np.sum(e1 > lim)) and out["outside_by"]["s"] == int(np.sum(sr > lim))
+    assert out["outside_constraints"] == int(np.sum((e1 > lim) | (sr > lim)))
+    assert 0 < out["outside_constraints"] < 16, (e1, sr)  # the count discriminates here

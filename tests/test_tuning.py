@@ -354,6 +354,15 @@ def test_cli_tune_scenario_default_writes_a_heldout_table_that_an_independent_ru
     assert held["tuned"]["median_ise_mm2s"] == pytest.approx(float(np.median(ise)), rel=1e-9)
     assert held["tuned"]["breached"] == int(np.sum(np.asarray(m.barrier_breached)))
     assert held["tuned"]["median_ise_mm2s"] < held["start"]["median_ise_mm2s"]
+    # the plants outside the tuner's own constraints: printed, and recounted from the same run for kb and
+    # the barrier (the soft ratios against 1 - margin, as the tuner's constraints h are)
+    t = held["tuned"]
+    assert "outside constraints (95% CI)" in printed
+    assert ("leave the tuner's own constraints" in printed) == (t["outside_constraints"] > 0)
+    lim = 1.0 - 0.05
+    assert t["outside_by"]["e1"] == int(np.sum(np.asarray(m.soft_e1_ratio) > lim))
+    assert t["outside_by"]["s"] == int(np.sum(np.asarray(m.soft_s_ratio) > lim))
+    assert max(t["outside_by"].values()) <= t["outside_constraints"] <= sum(t["outside_by"].values()) + t["nonfinite"]
 
 
 @pytest.mark.parametrize("table, key", [
