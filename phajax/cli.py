@@ -598,13 +598,13 @@ def _print_heldout(res, s, loaded, say=print):
     if "outside_constraints" in h["tuned"] and "outside_constraints" in h["start"]:  # margin, effort, stiffness too
         say(f"{'outside constraints (95% CI)':22s} {count(h['start'], 'outside_constraints'):>26s} "
             f"{count(h['tuned'], 'outside_constraints'):>26s}")
-        if h["tuned"]["outside_constraints"]:
-            by = ", ".join(f"{k} {v}" for k, v in h["tuned"].get("outside_by", {}).items() if v)
-            say(f"note: {h['tuned']['outside_constraints']} of the {n} unseen plants leave the tuner's own constraints"
-                f"{f' ({by})' if by else ''}; the verdict below rests on kb and the barrier. "
-                "`--set tuning.ascent=8` (a worst-plant search) held every constraint on 10,000 held-out plants "
-                "of the default case (docs/scenario_tuning.md)")
     say(f"{'non-finite runs':22s} {h['start']['nonfinite']:>26d} {h['tuned']['nonfinite']:>26d}")
+    if h["tuned"].get("outside_constraints"):
+        by = ", ".join(f"{k} {v}" for k, v in h["tuned"].get("outside_by", {}).items() if v)
+        say(f"note: {h['tuned']['outside_constraints']} of the {n} unseen plants leave the tuner's own constraints"
+            f"{f' ({by})' if by else ''}; the verdict below rests on kb and the barrier. "
+            "`--set tuning.ascent=8` (a worst-plant search) held every constraint on 10,000 held-out plants "
+            "of the default case (docs/scenario_tuning.md)")
     b = res.scenario_bound
     if b:
         say(f"scenario bound: the tuned gains satisfy all {b['n']} i.i.d. training and pool plants and are reproduced "
