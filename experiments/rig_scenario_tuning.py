@@ -102,10 +102,11 @@ def main(argv=None) -> dict:
     a = ap.parse_args(argv)
     settings = dict(SHORT if a.short else RIG_SETTINGS)
     for key in ("pool", "rounds"):
-        if getattr(a, key) is not None:
-            if getattr(a, key) < 1:
-                ap.error(f"--{key} = {getattr(a, key)}: must be a whole number >= 1")
-            settings[key] = getattr(a, key)
+        value = getattr(a, key)
+        if value is not None:
+            if value < 1:
+                ap.error(f"--{key} = {value}: must be a whole number >= 1")
+            settings[key] = value
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
