@@ -40,3 +40,23 @@ def test_bench_leaves_times_each_way_of_batching_the_same_plants():
     assert set(rows) == {"varied_leaves", "plus_frequency", "plus_13_plant_leaves", "plus_both"}
     assert rows["varied_leaves"]["slowdown_vs_varied_leaves"] == 1.0
     assert all(r["ise_max_rel_diff"] < 1e-9 and r["plant_steps_per_s"] > 0 for r in rows.values())
+
+
+def test_bench_ab_runs_each_variant_from_its_own_tree(tmp_path):
+    """benchmarks/bench_ab.py with two source trees: each worker imports the phajax of its variant's tree
+    (before the fix the repository's own phajax shadowed any other tree)."""
+    import json
+    import shutil
+    from pathlib import Path
+
+    from benchmarks import bench_ab
+
+    root = Path(bench_ab.HERE)
+    other = tmp_path / "other"
+    shutil.copytree(root / "phajax", other / "phajax", ignore=shutil.ignore_patterns("__pycache__"))
+    out = tmp_path / "ab.json"
+    bench_ab.main(["--variant", f"base={root}:", "--variant", f"other={other}:", "--task", "batch", "--n", "8",
+                   "--T", "0.01", "--rounds", "1", "--repeats", "1", "--devices", "1", "--out", str(out)])
+    rounds = json.loads(out.read_text())["rounds"]
+    files = {r["variant"]: Path(r["phajax"]).resolve() for r in rounds}
+    assert files["base"].is_relative_to(root) and files["other"].is_relative_to(other.resolve())
