@@ -420,3 +420,21 @@ def test_roughness_ftle_short_run_reads_the_roughness_file_and_scores_every_plan
     direct = float(phajax.simulate(dataclasses.replace(lc.case, gains=gains), cfg, save=False).metrics.burst)
     assert row["nominal"]["burst"] == pytest.approx(direct, rel=1e-6)
     assert json.loads((tmp_path / "f.json").read_text())["n_per_set"] == 4
+
+
+@pytest.mark.slow  # a study's smoke run (phase I, two phase IIs and the curvature probe at 0.2 s): out of CI for the suite's time
+def test_gauss_newton_short_compares_both_solvers_from_one_point(tmp_path):
+    from experiments import gauss_newton
+
+    res = gauss_newton.main(["--T", "0.2", "--out", str(tmp_path)])
+    assert (tmp_path / "gauss_newton.json").exists()
+    sl, gn = res["solvers"]["slsqp"], res["solvers"]["gn"]
+    assert sl["f_start"] == gn["f_start"]  # one start for both
+    for r in (sl, gn):
+        assert r["f_end"] <= r["f_start"] and r["h_end"] <= 0 and r["jacobians"] >= 1
+    assert gn["jacobians"] == gn["nit"]  # one Jacobian per Gauss–Newton iteration, none at rejected trials
+    cur = res["curvature"]  # the model's curvature of ln ISE is not sign-definite (its −g·gᵀ part): finite
+    assert np.isfinite(cur["model_curvature"]) and cur["slope"] < 0 and len(cur["rows"]) == 4
+    assert all(np.isfinite(r["second_difference"]) and np.isfinite(r["model(+t) - F"]) for r in cur["rows"])
+    with pytest.raises(SystemExit):
+        gauss_newton.main(["--T", "0"])

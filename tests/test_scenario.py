@@ -396,3 +396,80 @@ def test_heldout_counts_each_constraint_as_an_independent_run_does(setup):
     assert out["outside_by"]["e1"] == int(np.sum(e1 > lim)) and out["outside_by"]["s"] == int(np.sum(sr > lim))
     assert out["outside_constraints"] == int(np.sum((e1 > lim) | (sr > lim)))
     assert 0 < out["outside_constraints"] < 16, (e1, sr)  # the count discriminates here
+
+
+def test_gauss_newton_terms_are_the_isesums_own_and_leave_the_exact_jacobian_alone(setup):
+    """``solver = "gn"``'s Jacobian pass: Ts·Σe1² over the window samples is the run's own ISE, 2·Ts·Jᵀe/ISE
+    is forward mode's ∂ln ISE/∂θ, Ts·JᵀJ is symmetric positive semidefinite and matches central
+    differences of e1(t_k) (an independent route to J), and the plain Jacobian pass is unchanged."""
+    lc, spec, ev, theta0, plants = setup
+    v0, j0 = ev.jacobian(theta0, plants)
+    v, j = ev.jacobian_gn(theta0, plants)
+    np.testing.assert_allclose(v["ise_w"], v["ise"], rtol=1e-12)
+    ise = np.exp(v["logise"]) * 1e-6
+    np.testing.assert_allclose(2 * j["ejt"] / ise[:, None], j["logise"], rtol=1e-9, atol=1e-12)
+    for name in ("logise", "h"):  # the same values and tangents as the plain pass, to rounding
+        np.testing.assert_allclose(j[name], j0[name], rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(v[name], v0[name], rtol=1e-12, atol=1e-12)
+    g = j["gram"]
+    np.testing.assert_allclose(g, np.swapaxes(g, 1, 2), rtol=1e-12, atol=0)
+    assert np.linalg.eigvalsh(g).min() > -1e-9 * np.abs(g).max()
+    # J by central differences of the sampled error itself (phajax.simulate with save=True)
+    w0, w1 = CFG.window_samples
+
+    def e1(theta, i):
+        c = dataclasses.replace(lc.case, gains=PARAM.to_gains(jnp.asarray(theta), ev.kb, ev.e1_0))
+        c = unc.apply(c, sc._take(plants, [i])).case
+        c = jax.tree.map(lambda x: x[0] if np.ndim(x) else x, c)
+        return np.asarray(phajax.simulate(c, CFG).trajectory.signals.e1[w0 + 1: w1 + 1])
+
+    step = 1e-6
+    jd = np.stack([(e1(theta0 + step * np.eye(6)[k], 0) - e1(theta0 - step * np.eye(6)[k], 0)) / (2 * step)
+                   for k in range(6)], axis=-1)
+    gd = CFG.sample_dt * jd.T @ jd
+    np.testing.assert_allclose(g[0], gd, rtol=1e-4, atol=1e-6 * np.abs(gd).max())
+
+
+def test_gauss_newton_solver_keeps_every_constraint_and_lowers_f(setup):
+    lc, spec, ev, theta0, plants = setup
+    s = sc.Settings(solver="gn", maxiter=4)
+    prob = sc.SetProblem(ev, plants, s, sc.Counter(), n_obj=2)
+    assert prob.hmax(theta0) <= 0  # the paper's gains hold these two plants at 0.2 s
+    log = []
+    th = sc.phase2_gn(prob, theta0, theta0 - 1.0, theta0 + 1.0, s, log)
+    assert prob.hmax(th) <= 0 and prob.f(th) < prob.f(theta0)
+    entry = log[-1]
+    assert entry["solver"] == "gn" and 1 <= entry["nit"] <= 4 and entry["accepted_steps"] >= 1
+    assert prob.count.jac_calls == entry["nit"] and all(np.isfinite(x["predicted"]) for x in entry["steps"])
+    with pytest.raises(CaseError, match="tuning.measure"):
+        sc.Settings(solver="gn", measure="cvar")
+
+
+def test_explore_returns_the_best_feasible_member_that_passes_the_check(setup):
+    """``explore``: a global population search before phase II; the member returned is feasible, no
+    worse than the start, and the best one the check accepted; a member the check refuses is never
+    returned (a check that refuses all leaves the feasible start)."""
+    lc, spec, ev, theta0, plants = setup
+    s = sc.Settings(explore=4, popsize=6, sigma=0.5)
+    prob = sc.SetProblem(ev, plants, s, sc.Counter(), n_obj=2)
+    f0 = prob.f(theta0)
+    lo, hi = theta0 - 2.0, theta0 + 2.0
+    log = []
+    th = sc.explore(prob, theta0, lo, hi, s, log)
+    e = log[-1]
+    assert e["phase"] == "explore" and e["generations"] == 4 and e["refused"] == 0 and e["vetted"] >= 1
+    assert e["f_end"] <= f0 and e["best_f_by_generation"][-1] == e["f_end"]
+    assert all(a >= b for a, b in zip(e["best_f_by_generation"], e["best_f_by_generation"][1:]))
+    v, f, _ = prob.many(th[None], slack=0.0)
+    assert v[0] == 0 and f[0] == pytest.approx(e["f_end"], rel=1e-9)
+    assert np.all(th >= lo) and np.all(th <= hi)
+    seen = []
+    th_none = sc.explore(prob, theta0, lo, hi, s, log, check=lambda t: seen.append(t) or False)
+    np.testing.assert_array_equal(th_none, theta0)
+    assert log[-1]["refused"] == log[-1]["vetted"] == len(seen) >= 1 and log[-1]["f_end"] == pytest.approx(f0, rel=1e-9)
+    calls = []
+    th2 = sc.explore(prob, theta0, lo, hi, s, log, check=lambda t: calls.append(t.copy()) or len(calls) >= 2)
+    assert log[-1]["refused"] == 1 and any(np.array_equal(th2, c) for c in calls[1:])
+    assert not np.array_equal(th2, calls[0])  # the refused member is not returned
+    with pytest.raises(CaseError, match="tuning.explore"):
+        sc.Settings(explore=-1)

@@ -69,7 +69,7 @@ from phajax import uncertainty as unc
 from phajax.batches import metrics_fn, noise_keys
 from phajax.errors import CaseError
 from phajax.rig.case import RigSetup
-from phajax.simulate import SimConfig, init, prepare, rhs
+from phajax.simulate import SimConfig, init, prepare, rhs, simulate
 from phajax.stability import RK4_REAL_BOUND
 from phajax.stats import clopper_pearson, compression_bound
 
@@ -77,7 +77,7 @@ from .parameterisation import Parameterisation
 
 MEASURES = ("mean", "logmean", "cvar")
 CONSTRAINTS = ("soft", "exact")
-SOLVERS = ("slsqp", "cma")
+SOLVERS = ("slsqp", "cma", "gn")
 JACOBIANS = ("exact", "fd")
 NONFINITE_H = 10.0  # a non-finite run's constraint value: flat, and worse than any finite breach (log ratio
 # 10 ≈ 2e4×; breached runs measured up to ~5), so no solver prefers a diverged run to a breached one
@@ -129,7 +129,11 @@ class Settings:
     popsize: int = 16  # phase I: CMA-ES population (one vmapped call of popsize × |S| runs per generation)
     sigma: float = 1.0  # phase I: CMA-ES initial step in θ at most (log gain; 1.0 ≈ a factor e) ...
     sigma_min: float = 0.05  # ... and at least (σ0 = the start's largest h, clipped to these)
-    solver: str = "slsqp"  # phase II: "slsqp" (exact Jacobians) or "cma" (CMA-ES, cost-only populations)
+    solver: str = "slsqp"  # phase II: "slsqp" (exact Jacobians), "gn" (a trust-region SQP on the Gauss–Newton
+    # model of every training plant's per-sample error: exact tangents of e1(t)) or "cma" (CMA-ES, cost-only populations)
+    radius: float = 0.5  # phase II with solver = "gn": the trust region's first half-width in θ (log gain)
+    explore: int = 0  # round 0: at most this many CMA-ES generations of a global search in the run's box before
+    # phase II (feasible members ranked by F ahead of infeasible ones; 0: off, phase I stops at the first feasible)
     sigma_phase2: float = 0.3  # phase II with solver = "cma": the initial step in θ
     jacobian: str = "exact"  # phase II's derivatives: "exact" (forward mode) or "fd" (forward differences, one batch)
     fd_step: float = 1e-3  # the forward differences' step in θ (log gain)
@@ -159,7 +163,10 @@ class Settings:
         _finite("stiffness", self.stiffness, 0.0, RK4_REAL_BOUND)
         _finite("u_max", self.u_max, 0.0)
         _finite("resolution", self.resolution, 0.0)
-        for k in ("box", "step_box", "dt_tol", "sigma", "sigma_min", "sigma_phase2", "fd_step"):
+        if self.solver == "gn" and self.measure != "logmean":
+            raise CaseError(f"tuning.measure = {self.measure!r}: solver = \"gn\" models the mean log ISE only; "
+                            "use measure = \"logmean\" or solver = \"slsqp\"")
+        for k in ("box", "step_box", "dt_tol", "sigma", "sigma_min", "sigma_phase2", "fd_step", "radius"):
             _finite(k, getattr(self, k), 0.0, low_open=True)
         _finite("slack", self.slack, 0.0, 1.0)
         if self.bursts is not None:
@@ -167,7 +174,7 @@ class Settings:
         _finite("ftol", self.ftol, 0.0, low_open=True)
         for k in ("samples", "pool", "rounds", "maxiter", "chunk", "popsize", "generations"):
             _positive_int(k, getattr(self, k))
-        for k in ("heldout", "add", "check_plants", "refine", "ascent", "ascent_steps", "nudges"):
+        for k in ("heldout", "add", "check_plants", "refine", "ascent", "ascent_steps", "nudges", "explore"):
             _positive_int(k, getattr(self, k), 0)
 
     @classmethod
@@ -259,6 +266,20 @@ class Evaluator:
                             "(SimConfig.bursts); leave it out on a [rig] case")
         sim = metrics_fn(SimConfig(), config) if self.rig else metrics_fn(
             dataclasses.replace(config, bursts=True) if bursts is not None else config)
+        if settings.solver == "gn" and self.rig:
+            raise CaseError('tuning.solver = "gn": its model is the per-sample error of the simulation; use '
+                            '"slsqp" or "cma" on a [rig] case')
+        if not self.rig:  # the run with e1 at the window's samples: solver = "gn"'s Jacobian (compiled only if used)
+            sim_cfg = dataclasses.replace(config, bursts=True) if bursts is not None else config
+            w0, w1 = sim_cfg.window_samples
+            self._ts = sim_cfg.sample_dt
+
+            def sim_e(c, _key):
+                """The metrics and e1 at the samples the ISE sums (i0 < i ≤ i1: skeleton._accumulate)."""
+                r = simulate(c, sim_cfg, save=True)
+                return r.metrics, r.trajectory.signals.e1[w0 + 1: w1 + 1]
+        else:
+            sim_e = None
         lim = 1.0 - settings.margin
         kappa, dt = settings.stiffness, stiffness_dt or step_of(config)
         observer = config.config.observer if self.rig else config.observer
@@ -274,11 +295,12 @@ class Evaluator:
             c = dataclasses.replace(plant_case, gains=param.to_gains(theta, self.kb, self.e1_0))
             return stiffest_mode(c, observer) if kappa > 0 else jnp.zeros(())
 
-        def one(theta, plant_case, key, lam):
-            """One plant's outputs; ``lam`` its :func:`stiffest_mode` at θ (computed apart: see _lam)."""
+        def one(theta, plant_case, key, lam, with_e=False):
+            """One plant's outputs; ``lam`` its :func:`stiffest_mode` at θ (computed apart: see _lam);
+            ``with_e``: also e1 at the window's samples (``"e1w"``, for solver = "gn")."""
             gains = param.to_gains(theta, self.kb, self.e1_0)
             c = dataclasses.replace(plant_case, gains=gains)
-            m = sim(c, key)
+            m, e1w = sim_e(c, key) if with_e else (sim(c, key), None)
             if settings.constraint == "soft":
                 ge, gs = m.soft_e1_ratio, m.soft_s_ratio
             else:
@@ -300,6 +322,8 @@ class Evaluator:
             else:  # written as before the floor existed: the same expression compiles to the same bits
                 logise = jnp.where(ok, jnp.log(jnp.maximum(m.ise, 1e-300) * 1e6), NONFINITE_LOGISE)
             out = {"logise": logise, "h": h}
+            if with_e:
+                out["e1w"] = jnp.where(ok, e1w, 0.0)
             aux = {**out, "ise": jnp.where(ok, m.ise, jnp.inf), "peak_e1": m.peak_abs_e1,
                    "s_ratio": m.max_s_over_rho if m.has_barrier else jnp.zeros(()), "lam_dt": lam * dt,
                    "max_abs_u": m.max_abs_u, "effort": m.effort,
@@ -330,12 +354,20 @@ class Evaluator:
     def _fn(self, kind, in_axes):
         key = (kind, jax.tree.structure(in_axes), tuple(jax.tree.leaves(in_axes)))
         if key not in self._fns:
-            if kind == "jac":  # the tangents along the rows of `basis`: jax.jacfwd's own construction
+            if kind in ("jac", "jac_gn"):  # the tangents along the rows of `basis`: jax.jacfwd's own construction
+                with_e = kind == "jac_gn"
+
                 def cols(th, c, k, lam, dlam, basis):
                     # λ enters as its value plus its θ-gradient times the step: exactly λ at θ, tangent dλ·t
-                    g = lambda x: self._one(x, c, k, lam + jnp.dot(dlam, x - th))  # noqa: E731
+                    g = lambda x: self._one(x, c, k, lam + jnp.dot(dlam, x - th), with_e)  # noqa: E731
                     push = partial(jax.jvp, g, (th,), has_aux=True)
-                    _, jac, aux = jax.vmap(lambda t: push((t,)), out_axes=(None, -1, None))(basis)
+                    out, jac, aux = jax.vmap(lambda t: push((t,)), out_axes=(None, -1, None))(basis)
+                    if with_e:  # the Gauss–Newton terms of the ISE: Ts·JᵀJ and Ts·Jᵀe, J = ∂e1(t_k)/∂θ
+                        je = jac.pop("e1w")  # (samples, d)
+                        jac["gram"] = self._ts * je.T @ je
+                        jac["ejt"] = self._ts * je.T @ out["e1w"]
+                        aux = {**aux, "ise_w": self._ts * jnp.sum(out["e1w"] ** 2)}
+                        aux.pop("e1w")
                     return jac, aux
 
                 f = jax.vmap(cols, in_axes=(None, in_axes, 0, 0, 0, None))
@@ -418,6 +450,15 @@ class Evaluator:
         vals, n = self._padded(values)
         lam, dlam = self._lam("lam", theta, vals), self._lam("lam_jac", theta, vals)
         jac, aux = self._launch("jac", theta, vals, self.devices[0], lam, dlam, np.eye(np.size(theta)))
+        return {k: np.asarray(v)[:n] for k, v in aux.items()}, {k: np.asarray(v)[:n] for k, v in jac.items()}
+
+    def jacobian_gn(self, theta, values: dict):
+        """As :meth:`jacobian`, plus each plant's Gauss–Newton terms of its ISE from the exact tangents
+        of e1 at every window sample: ``"gram"`` = Ts·JᵀJ (n, d, d) and ``"ejt"`` = Ts·Jᵀe (n, d), in m²·s
+        (so ∂ISE/∂θ = 2·ejt); the values get ``"ise_w"`` = Ts·Σe1², the ISE recomputed from the samples."""
+        vals, n = self._padded(values)
+        lam, dlam = self._lam("lam", theta, vals), self._lam("lam_jac", theta, vals)
+        jac, aux = self._launch("jac_gn", theta, vals, self.devices[0], lam, dlam, np.eye(np.size(theta)))
         return {k: np.asarray(v)[:n] for k, v in aux.items()}, {k: np.asarray(v)[:n] for k, v in jac.items()}
 
     def jacobian_fd(self, theta, values: dict, step: float):
@@ -619,7 +660,7 @@ class SetProblem:
             self.count.value_plants += self.n * (len(theta) + 1) * self.count.weight
             self.count.value_calls += 1
         if k not in self._j:
-            v, j = self.ev.jacobian(theta, self.plants)
+            v, j = (self.ev.jacobian_gn if self.s.solver == "gn" else self.ev.jacobian)(theta, self.plants)
             # a non-finite tangent (a run that explodes along θ) carries no direction: 0, and counted
             bad = sum(int(np.sum(~np.isfinite(x))) for x in j.values())
             self.nonfinite_tangents += bad
@@ -741,6 +782,65 @@ def phase1(prob: SetProblem, theta, lo, hi, settings: Settings, log: list, seed:
     return best[0]
 
 
+def explore(prob: SetProblem, theta, lo, hi, settings: Settings, log: list, seed: int = 0, check=None) -> np.ndarray:
+    """``explore`` > 0, round 0 only: a global CMA-ES search in the run's box [lo, hi] before phase II.
+    Members are ranked as in phase I (feasible ones by F ahead of every infeasible one, those by V
+    at no slack); σ0 = ``sigma``; it runs ``explore`` generations, or stops earlier when the best
+    feasible F has gained less than 0.01 in 30 generations (measured from the paper's gains: a
+    plateau of 15 generations, then a gain of 10 in ln ISE).
+
+    ``check(θ) -> bool`` (the round check: the constraints at a quarter of the step) vets every
+    feasible member that would become the best so far, at most 2 per generation, before it is
+    believed; a member that fails ranks behind every infeasible one, so the search learns to leave
+    that region. Without it a population search finds the gains that only the integrator makes
+    feasible (measured from the naive start: the 8 best members of an unvetted search all failed
+    the check, docs/scenario_tuning.md, "Explore first"). Returns the best vetted feasible member,
+    else the least violating member (phase I goes on from it), else θ.
+
+    Why: phase I stops at the first feasible point and SLSQP then descends into the basin nearest
+    it; from a start 100× off that basin is a poor one (the naive start's result: median ISE 0.74×
+    the paper gains')."""
+    import cma  # noqa: PLC0415
+
+    t0 = time.time()
+    theta = np.clip(np.asarray(theta, float), lo, hi)
+    v0, f0, _ = (x[0] for x in prob.many(theta[None], slack=0.0))
+    best = (theta.copy(), float(f0)) if v0 == 0 else (None, math.inf)
+    best_v = (theta.copy(), float(v0))
+    es = cma.CMAEvolutionStrategy(theta, settings.sigma, {
+        "bounds": [list(lo), list(hi)], "popsize": settings.popsize, "seed": 201 + seed,
+        "maxiter": settings.explore, "verbose": -9, "tolfun": 0, "tolx": 1e-9, "tolstagnation": 10**9})
+    trace, gens, vetted, refused = [], 0, 0, 0
+    while not es.stop():
+        pop = np.asarray(es.ask())
+        v, f, _ = prob.many(pop, slack=0.0)
+        rank = np.where(v > 0, 1e3 + v, f - (np.max(f) + 1.0))
+        tries = 0
+        for i in np.flatnonzero(v == 0)[np.argsort(f[v == 0], kind="stable")]:
+            if f[i] >= best[1] or tries == 2:
+                break
+            tries += 1
+            vetted += 1
+            if check is None or check(pop[i]):
+                best = (pop[i].copy(), float(f[i]))
+                break
+            refused += 1
+            rank[i] = 2e3 + np.max(v)  # behind every infeasible member
+        es.tell(list(pop), rank.tolist())
+        gens += 1
+        if best[0] is None and v.min() < best_v[1]:
+            best_v = (pop[int(np.argmin(v))].copy(), float(v.min()))
+        trace.append(best[1])
+        if len(trace) > 30 and np.isfinite(trace[-31]) and trace[-31] - trace[-1] < 0.01:
+            break
+    out = best[0] if best[0] is not None else best_v[0]
+    log.append({"phase": "explore", "n": prob.n, "f_start": float(f0), "f_end": best[1] if best[0] is not None else None,
+                "v_end": None if best[0] is not None else best_v[1], "vetted": vetted, "refused": refused,
+                "generations": gens, "evaluations": gens * settings.popsize, "best_f_by_generation": trace,
+                "wall_s": time.time() - t0})
+    return out
+
+
 def phase2(prob: SetProblem, theta, lo, hi, settings: Settings, log: list) -> np.ndarray:
     """Lower F with every h ≤ 0: SLSQP with the objective gradient and the constraints' Jacobian, in the
     box. SLSQP judges steps by an ℓ1 merit function, so a step that breaches is shortened by its line
@@ -760,6 +860,93 @@ def phase2(prob: SetProblem, theta, lo, hi, settings: Settings, log: list) -> np
     log.append({"phase": 2, "n": prob.n, "f_start": f0, "f_end": prob.f(cand), "h_end": prob.hmax(cand),
                 "nit": int(res.nit), "message": str(res.message), "accepted": bool(ok), "wall_s": time.time() - t0})
     return cand if ok else np.asarray(theta, float)
+
+
+def gn_model(prob: SetProblem, theta):
+    """The Gauss–Newton model of F = mean ln ISE at θ: (c, B, I), each plant's ISE modelled as
+    ISE_i(θ + d) ≈ I_i + 2·c_i·d + dᵀB_i·d = Ts·Σ_k (e_ik + J_ik·d)² (+ the floor), with J_ik = ∂e1(t_k)/∂θ
+    the exact tangents at every window sample; F's model is then mean_i ln(ISE_i model / I_i)."""
+    v, j = prob.jac(theta)
+    n = prob.n_obj
+    ise = np.exp(v["logise"][:n]) * 1e-6  # m²·s, the floor included as in F
+    return j["ejt"][:n], 0.5 * (j["gram"][:n] + np.swapaxes(j["gram"][:n], 1, 2)), ise
+
+
+def gn_step(model, h, dh, lo, hi):
+    """The step d minimising the model F(θ + d) − F(θ) = mean_i ln(1 + (2c_i·d + dᵀB_i·d)/I_i) subject to
+    h + dh·d ≤ 0 and lo ≤ d ≤ hi (SLSQP on the model itself, d unknowns, no simulation), and the
+    decrease the model predicts."""
+    c, b, ise = model
+    cw, bw = c / ise[:, None], b / ise[:, None, None]
+
+    def m(d):
+        q = 1.0 + 2.0 * cw @ d + np.einsum("i,nij,j->n", d, bw, d)
+        return float(np.mean(np.log(np.maximum(q, 1e-300))))
+
+    def dm(d):
+        q = 1.0 + 2.0 * cw @ d + np.einsum("i,nij,j->n", d, bw, d)
+        return np.mean((2.0 * cw + 2.0 * np.einsum("nij,j->ni", bw, d)) / np.maximum(q, 1e-300)[:, None], axis=0)
+
+    res = so.minimize(m, np.zeros(c.shape[1]), jac=dm, method="SLSQP", bounds=list(zip(lo, hi)),
+                      constraints=[{"type": "ineq", "fun": lambda d: -(h + dh @ d), "jac": lambda d: -dh}],
+                      options={"maxiter": 200, "ftol": 1e-12})
+    d = np.clip(np.asarray(res.x, float), lo, hi)
+    return d, -m(d)
+
+
+def phase2_gn(prob: SetProblem, theta, lo, hi, settings: Settings, log: list) -> np.ndarray:
+    """``solver = "gn"``: lower F with every h ≤ 0 by a feasible trust-region SQP on the Gauss–Newton
+    model of :func:`gn_model`, with the constraints linearised by their exact Jacobians.
+
+    Each iteration solves the model's QP in the box ∩ {‖d‖∞ ≤ Δ}, runs the trial point on S (cost
+    only) and accepts it only if every h ≤ 0 there and F is lower; then one value+Jacobian pass at
+    the new point. A trial that breaches is corrected once on the same model (a second-order
+    correction: each linearised constraint backed off by the curvature error it showed at the trial,
+    Nocedal & Wright §18.3), so a step along an active constraint is not lost to that constraint's
+    curvature. Δ doubles when the step reached it and F fell by ≥ 3/4 of the predicted decrease and is
+    quartered on a rejected or poor step (Moré's rule). What SLSQP learns by BFGS over many Jacobians
+    is in the model from the first: the exact tangent of every window sample of every training plant.
+    Stops when the predicted decrease is below ``ftol``, Δ below 1e-3, or after ``maxiter`` Jacobians."""
+    t0 = time.time()
+    th = np.asarray(theta, float)
+    f = f0 = prob.f(th)
+    delta, nit, trials, accepted, corrections, msg = settings.radius, 0, 0, 0, 0, "iteration limit"
+    steps = []  # every trial: the model's predicted decrease of F against the one measured
+    while nit < settings.maxiter and msg == "iteration limit":
+        model = gn_model(prob, th)
+        h, dh = prob.h(th), prob.dh(th)
+        nit += 1
+        back, corrected = np.zeros_like(h), False
+        while True:
+            d, pred = gn_step(model, h + back, dh, np.maximum(lo - th, -delta), np.minimum(hi - th, delta))
+            if pred < settings.ftol:
+                msg = "predicted decrease below ftol"
+                break
+            trials += 1
+            ft, ht = prob.f(th + d), prob.h(th + d)
+            size = float(np.max(np.abs(d)))
+            steps.append({"jacobian": nit, "radius": delta, "size": size, "predicted": pred, "actual": f - ft,
+                          "hmax": float(ht.max())})
+            if ht.max() <= 0 and ft < f:
+                ratio = (f - ft) / pred
+                th, f, accepted = th + d, ft, accepted + 1
+                if ratio >= 0.75 and size >= 0.99 * delta:
+                    delta = min(2.0 * delta, settings.step_box)
+                elif ratio < 0.25:
+                    delta = 0.25 * size
+                break
+            if ht.max() > 0 and not corrected:  # the second-order correction, on the same model
+                back = np.maximum(back, ht - (h + dh @ d))
+                corrected, corrections = True, corrections + 1
+                continue
+            delta, corrected = 0.25 * size, False
+            if delta < 1e-3:
+                msg = "trust region below 1e-3"
+                break
+    log.append({"phase": 2, "solver": "gn", "n": prob.n, "f_start": f0, "f_end": f, "h_end": prob.hmax(th),
+                "nit": nit, "trials": trials, "accepted_steps": accepted, "corrections": corrections,
+                "steps": steps, "message": msg, "accepted": bool(f < f0), "wall_s": time.time() - t0})
+    return th
 
 
 def phase2_cma(prob: SetProblem, theta, lo, hi, settings: Settings, log: list, seed: int = 0) -> np.ndarray:
@@ -801,7 +988,7 @@ def solve_round(prob: SetProblem, theta, lower, upper, settings: Settings, log: 
     if prob.hmax(theta) <= 0:
         lo = np.maximum(lower, theta - settings.step_box)
         hi = np.minimum(upper, theta + settings.step_box)
-        solve = phase2 if settings.solver == "slsqp" else partial(phase2_cma, seed=seed)
+        solve = {"slsqp": phase2, "gn": phase2_gn}.get(settings.solver) or partial(phase2_cma, seed=seed)
         theta = solve(prob, theta, lo, hi, settings, log)
     return theta
 
@@ -876,14 +1063,15 @@ def worst_plants(ev: Evaluator, theta, starts: dict, spec: unc.Spec, steps: int,
     return {k: vals[k] for k in starts}, best_h
 
 
-def measure_jac_ratio(ev: Evaluator, theta, plants: dict, reps: int = 2) -> float:
+def measure_jac_ratio(ev: Evaluator, theta, plants: dict, reps: int = 2, solver: str = "slsqp") -> float:
     """Wall time of value+Jacobian over cost-only on the same batch (both compiled first; both run on
     the first device)."""
-    ev.values(theta, plants), ev.jacobian(theta, plants)
+    jac = ev.jacobian_gn if solver == "gn" else ev.jacobian
+    ev.values(theta, plants), jac(theta, plants)
     tv = tj = float("inf")
     for _ in range(reps):
         t = time.perf_counter(); ev.values(theta, plants); tv = min(tv, time.perf_counter() - t)  # noqa: E702
-        t = time.perf_counter(); ev.jacobian(theta, plants); tj = min(tj, time.perf_counter() - t)  # noqa: E702
+        t = time.perf_counter(); jac(theta, plants); tj = min(tj, time.perf_counter() - t)  # noqa: E702
     return tj / tv
 
 
@@ -1127,8 +1315,8 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
     total = settings.rounds + 2
     if not math.isfinite(counter.jac_ratio) and settings.jacobian == "fd":
         counter.jac_ratio = float(theta0.size + 1)  # by construction: d + 1 cost runs per plant
-    if not math.isfinite(counter.jac_ratio) and settings.solver == "slsqp":  # no Jacobian is taken otherwise
-        counter.jac_ratio = measure_jac_ratio(ev, np.asarray(st.theta), base)
+    if not math.isfinite(counter.jac_ratio) and settings.solver in ("slsqp", "gn"):  # no Jacobian is taken otherwise
+        counter.jac_ratio = measure_jac_ratio(ev, np.asarray(st.theta), base, solver=settings.solver)
         counter.value_plants += 3 * n_set  # the timing passes count too
         counter.jac_plants += 3 * n_set
     last_pool = None  # the pool's values at the last round's result (the step check reuses them)
@@ -1137,6 +1325,12 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
         prob = SetProblem(ev, plants, settings, counter, n_obj=n_set)
         theta = restore_finite(prob, np.asarray(st.theta), [np.asarray(a) for a in st.anchors], st.log)
         st.anchors.append(theta.tolist())
+        if st.round == 0 and settings.explore:
+            def vet(th, prob=prob, plants=plants, run_cfg=run_cfg):
+                counter.value_plants += 4 * prob.n * counter.weight
+                return round_check(case, param, run_cfg, settings, th, plants)["passed"]
+
+            theta = explore(prob, theta, lower, upper, settings, st.log, check=vet if settings.refine else None)
         theta = solve_round(prob, theta, lower, upper, settings, st.log, seed=st.round)
         # the step follows the candidate: a result that leaves its constraints at a quarter step is the
         # integrator's, so the round is solved again, from its start, at that step (at most `refine` times)
