@@ -439,3 +439,15 @@ def test_the_printout_says_when_the_run_stopped_with_pool_plants_outside_its_con
     note = printed(done=False)
     assert len(note) == 1 and "37 of the pool's 1000 plants" in note[0] and "on stiffness" in note[0]
     assert printed(done=True) == []
+
+
+def test_the_gauss_newton_solver_and_explore_are_checked_before_anything_runs():
+    """``solver = "gn"`` needs the simulation's per-sample error: refused on a [rig] case; ``explore``
+    and ``radius`` are validated like every other key."""
+    assert tcfg.plan({"solver": "gn", "explore": 5, "radius": 0.2}, "spc").settings.solver == "gn"
+    with pytest.raises(CaseError, match='tuning.solver = "gn"'):
+        tcfg.plan({"method": "scenario", "solver": "gn"}, "spc", rig=True)
+    for bad, key in (({"explore": -3}, "tuning.explore"), ({"radius": 0.0}, "tuning.radius"),
+                     ({"solver": "gn", "measure": "cvar"}, "tuning.measure")):
+        with pytest.raises(CaseError, match=key):
+            tcfg.plan(bad, "spc")

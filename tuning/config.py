@@ -72,6 +72,8 @@ def plan(raw: dict | None, controller: str, *, steps=None, samples=None, rig: bo
     param = _bounds(raw.pop("bounds", {}), controller)
     if rig:  # the rig's tangents explode (docs/rig.md) and its controller is sampled: cost-only, no stiffness
         raw.setdefault("solver", "cma")
+        if raw["solver"] == "gn":
+            raise CaseError(scenario.GN_ON_RIG)
         raw.setdefault("stiffness", 0.0)
         if raw["stiffness"] != 0:
             raise CaseError(f"tuning.stiffness = {raw['stiffness']!r}: on a [rig] case it must be 0 (the rig's "

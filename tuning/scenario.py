@@ -79,6 +79,8 @@ MEASURES = ("mean", "logmean", "cvar")
 CONSTRAINTS = ("soft", "exact")
 SOLVERS = ("slsqp", "cma", "gn")
 JACOBIANS = ("exact", "fd")
+GN_ON_RIG = ('tuning.solver = "gn": its model is the per-sample error of the simulation; use "slsqp" or "cma" '
+             "on a [rig] case")
 NONFINITE_H = 10.0  # a non-finite run's constraint value: flat, and worse than any finite breach (log ratio
 # 10 ≈ 2e4×; breached runs measured up to ~5), so no solver prefers a diverged run to a breached one
 BURST_SCALE = 20.0  # [1/s]: the bursts constraint's h = (burst − μ)/BURST_SCALE (h = 0.05: 1 1/s above μ)
@@ -267,8 +269,7 @@ class Evaluator:
         sim = metrics_fn(SimConfig(), config) if self.rig else metrics_fn(
             dataclasses.replace(config, bursts=True) if bursts is not None else config)
         if settings.solver == "gn" and self.rig:
-            raise CaseError('tuning.solver = "gn": its model is the per-sample error of the simulation; use '
-                            '"slsqp" or "cma" on a [rig] case')
+            raise CaseError(GN_ON_RIG)
         if not self.rig:  # the run with e1 at the window's samples: solver = "gn"'s Jacobian (compiled only if used)
             sim_cfg = dataclasses.replace(config, bursts=True) if bursts is not None else config
             w0, w1 = sim_cfg.window_samples
@@ -438,7 +439,7 @@ class Evaluator:
         outs = [self._launch("many", thetas[rows], vals, d, lam[rows]) for rows, d in zip(parts, self.devices)]
         return {k: np.concatenate([np.asarray(o[k]) for o in outs])[:, :n] for k in outs[0]}
 
-    def jacobian(self, theta, values: dict):
+    def jacobian(self, theta, values: dict, gn: bool = False):
         """Values and θ-Jacobians on ``values``, in one forward-mode pass on the first device.
 
         Not split between devices, on purpose: each device running the primal and half the tangents
@@ -449,17 +450,17 @@ class Evaluator:
         split between devices bit for bit, are split instead."""
         vals, n = self._padded(values)
         lam, dlam = self._lam("lam", theta, vals), self._lam("lam_jac", theta, vals)
-        jac, aux = self._launch("jac", theta, vals, self.devices[0], lam, dlam, np.eye(np.size(theta)))
+        jac, aux = self._launch("jac_gn" if gn else "jac", theta, vals, self.devices[0], lam, dlam,
+                                np.eye(np.size(theta)))
         return {k: np.asarray(v)[:n] for k, v in aux.items()}, {k: np.asarray(v)[:n] for k, v in jac.items()}
 
     def jacobian_gn(self, theta, values: dict):
         """As :meth:`jacobian`, plus each plant's Gauss–Newton terms of its ISE from the exact tangents
         of e1 at every window sample: ``"gram"`` = Ts·JᵀJ (n, d, d) and ``"ejt"`` = Ts·Jᵀe (n, d), in m²·s
         (so ∂ISE/∂θ = 2·ejt); the values get ``"ise_w"`` = Ts·Σe1², the ISE recomputed from the samples."""
-        vals, n = self._padded(values)
-        lam, dlam = self._lam("lam", theta, vals), self._lam("lam_jac", theta, vals)
-        jac, aux = self._launch("jac_gn", theta, vals, self.devices[0], lam, dlam, np.eye(np.size(theta)))
-        return {k: np.asarray(v)[:n] for k, v in aux.items()}, {k: np.asarray(v)[:n] for k, v in jac.items()}
+        if self.rig:
+            raise CaseError(GN_ON_RIG)
+        return self.jacobian(theta, values, gn=True)
 
     def jacobian_fd(self, theta, values: dict, step: float):
         """As :meth:`jacobian`, by forward differences of step ``step`` in each θ direction: θ and its
