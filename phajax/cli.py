@@ -519,7 +519,8 @@ def _tune_scenario(args, loaded, raw, plan, out: Path) -> int:
                                        "settings": {k: getattr(s, k) for k in sorted(s.keys())},
                                        "rounds": st.rounds, "solves": st.log, "work": st.counter.as_dict(),
                                        "step_checks": res.step_checks, "eval_dt": res.eval_dt,
-                                       "train_dt": res.train_dt, "refinements": st.refinements,
+                                       "train_dt": res.train_dt, "train_T": res.train_T, "late": st.late,
+                                       "refinements": st.refinements,
                                        "set_size": res.set_size, "theta0": res.theta0.tolist(),
                                        "theta": res.theta.tolist(), "found": st.found, "added": st.added,
                                        "provenance": numerics()})
@@ -551,7 +552,7 @@ def _print_heldout(res, s, loaded, say=print):
             why = f"limit {s.dt_tol:.0%}"
         say(f"step check (dt = {chk['dt']:g} s against {chk['dt_fine']:g} s, {chk['n']} plants): {k} moved "
               f"{chk['rel_change'][k]:.2%}, {'passed' if chk['passed'] else 'failed'} ({why})")
-    from tuning.scenario import step_of
+    from tuning.scenario import horizon_of, step_of
 
     chk = res.step_checks[-1]
     dt0 = step_of(loaded.rig if loaded.rig is not None else loaded.config)
@@ -572,6 +573,14 @@ def _print_heldout(res, s, loaded, say=print):
         why = ("the step the last rounds were solved at" if res.eval_dt == res.train_dt
                else f"at dt = {res.train_dt:g} s they move by more than {s.dt_tol:.0%}")
         say(f"note: the numbers below are at dt = {res.eval_dt:g} s, {where}; {why}")
+    case_T = horizon_of(loaded.rig if loaded.rig is not None else loaded.config)
+    for lt in res.state.late:
+        say(f"note: after round {lt['round']}, {lt['plants']} pool plants left kb or the barrier (or diverged) within "
+            f"the case's {case_T:g} s but not within the rounds' {lt['T']:g} s; they joined the scenario set and the "
+            f"rounds ran {lt['T_new']:g} s from then on")
+    if res.train_T and res.train_T != case_T:
+        say(f"note: the rounds ran {res.train_T:g} s (tuning.horizon, a quarter of the cost: docs/scenario_tuning.md); "
+            f"the step check and the held-out check ran the case's {case_T:g} s")
     h = res.heldout
     if not h:
         return
@@ -607,9 +616,12 @@ def _print_heldout(res, s, loaded, say=print):
             "of the default case (docs/scenario_tuning.md)")
     b = res.scenario_bound
     if b:
-        say(f"scenario bound: the tuned gains satisfy all {b['n']} i.i.d. training and pool plants and are reproduced "
-            f"from {b['k']} of them, so their violation probability is <= {b['epsilon']:.3g} at 95 % (compression "
-            "bound, no convexity needed; the held-out interval above is tighter)")
+        runs = (f" on the rounds' {b['horizon_s']:g} s runs" if b.get("horizon_s") and b["horizon_s"] != horizon_of(
+            loaded.rig if loaded.rig is not None else loaded.config) else "")
+        say(f"scenario bound: the tuned gains satisfy all {b['n']} i.i.d. training and pool plants{runs} and are "
+            f"reproduced from {b['k']} of them, so their violation probability{runs and ' there'} is <= "
+            f"{b['epsilon']:.3g} at 95 % (compression bound, no convexity needed; the held-out interval above is "
+            "tighter)")
     t, a = h["tuned"], h["start"]
     bad = t["violated"] + (t["breached"] if loaded.controller == "spc" else 0) + t["nonfinite"]
     ratio = t["median_ise_mm2s"] / a["median_ise_mm2s"]

@@ -254,6 +254,64 @@ def test_a_round_whose_result_leaves_a_constraint_at_a_quarter_step_is_solved_ag
     assert sc.round_check(lc.case, PARAM, CFG, sc.Settings(), theta0, set_plants)["passed"]
 
 
+def test_a_short_training_horizon_runs_the_rounds_short_and_the_checks_at_the_cases_horizon(setup):
+    """``tuning.horizon``: the rounds (their F and constraints, the pool) run the shortened case, its window
+    the last fifth; the step check and the held-out check run the case's own horizon. Checked against
+    independent evaluations at each horizon, which differ."""
+    lc, spec, ev, theta0, plants = setup
+    case_cfg = phajax.SimConfig(T=0.4, window=(0.32, 0.4))
+    s = sc.Settings(samples=2, pool=8, rounds=1, maxiter=1, chunk=8, heldout=8, check_plants=0, nudges=0,
+                    refine=0, horizon=0.2)
+    short = sc.training_config(case_cfg, s)
+    assert short.T == 0.2 and short.window == pytest.approx((0.16, 0.2), rel=1e-12)
+    for h in (0.0, 0.4, 1.0):  # off, or not shorter: the case's own
+        assert sc.training_config(case_cfg, dataclasses.replace(s, horizon=h)) is case_cfg
+    with pytest.raises(CaseError, match=r"tuning\.horizon = 0\.2005"):  # not a whole number of 1 ms samples
+        sc.training_config(case_cfg, dataclasses.replace(s, horizon=0.2005))
+    res = sc.tune(lc.case, PARAM, case_cfg, spec, theta0, settings=s, log=None)
+    assert res.train_T == 0.2 and (res.scenario_bound is None or res.scenario_bound["horizon_s"] == 0.2)
+    set_plants = sc.plant_values(spec, sc.SET_OFFSET, [0, 1])
+    f_at = {T: sc.measure_value(sc.evaluator(lc.case, PARAM, cfg, s).values(res.theta, set_plants)["logise"], s)
+            for T, cfg in ((0.2, short), (0.4, case_cfg))}
+    assert abs(f_at[0.2] - f_at[0.4]) > 1e-3  # the two horizons are told apart
+    # (the round's F may come from the Jacobian pass's primal, equal to a cost pass's to ~1e-8)
+    assert res.state.rounds[0]["set_f"] == pytest.approx(f_at[0.2], abs=1e-5)
+    hp = sc.plant_values(spec, sc.HELDOUT_OFFSET, np.arange(8))
+    held = {T: sc.heldout(lc.case, PARAM, cfg, s, {"tuned": res.theta}, hp)["tuned"]["median_ise_mm2s"]
+            for T, cfg in ((0.2, short), (0.4, case_cfg))}
+    assert res.heldout["tuned"]["median_ise_mm2s"] == pytest.approx(held[0.4], rel=1e-12)
+    assert held[0.2] != pytest.approx(held[0.4], rel=1e-3)
+    assert res.step_checks[0]["dt"] == case_cfg.dt and res.step_checks[0]["T"] == 0.4
+
+
+def test_the_late_check_lengthens_the_horizon_when_a_pool_plant_leaves_the_barrier_only_later(setup):
+    """At the paper's gains, pool plants 3 and 5 of this case reach |s|/ρ = 0.25 and 0.47 within 0.4 s but
+    stay below 0.05 within 0.2 s (measured here). With 1 − margin = 0.2 between, rounds at 0.2 s find the
+    pool clean; the late check at the case's 0.4 s must find exactly those two (by their exact peaks, from
+    an independent evaluation at 0.4 s), add them to S and run the next round at twice the horizon."""
+    lc, spec, ev, theta0, plants = setup
+    case_cfg = phajax.SimConfig(T=0.4, window=(0.32, 0.4))
+    s = sc.Settings(samples=2, pool=8, rounds=2, maxiter=1, step_box=1e-9, chunk=8, heldout=0, check_plants=0,
+                    nudges=0, refine=0, horizon=0.2, margin=0.8, generations=2)
+    res = sc.tune(lc.case, PARAM, case_cfg, spec, theta0, settings=s, log=None)
+    r0 = res.state.rounds[0]
+    assert r0["T"] == 0.2 and r0["pool_violating"] == 0
+    pool = sc.plant_values(spec, sc.POOL_OFFSET, np.arange(8))
+    start = dict(zip(PARAM.names, (float(g) for g in PARAM.to_gains(jnp.asarray(theta0), ev.kb, ev.e1_0))))
+    assert r0["gains"] == pytest.approx(start, rel=1e-8)  # the trust box of 1e-9 keeps round 0 at the start
+    v = sc.evaluator(lc.case, PARAM, case_cfg, s).values(theta0, pool)
+    late = np.flatnonzero(~v["finite"] | (np.maximum(v["peak_e1"] / ev.kb, v["s_ratio"]) > 0.2))
+    assert sorted(late.tolist()) == [3, 5]
+    (lt,) = res.state.late
+    assert (lt["round"], lt["T"], lt["T_new"], lt["plants"]) == (0, 0.2, 0.4, 2) and sorted(lt["added"]) == [3, 5]
+    assert r0["late_plants"] == 2 and set(lt["added"]) <= set(res.state.added)
+    assert res.state.rounds[1]["T"] == 0.4 and res.train_T == 0.4 and res.state.counter.weight == 1.0
+    # without a shorter horizon nothing is checked late
+    plain = sc.tune(lc.case, PARAM, case_cfg, spec, theta0, settings=dataclasses.replace(s, horizon=0.0, rounds=1),
+                    log=None)
+    assert plain.state.late == [] and "late_plants" not in plain.state.rounds[0] and plain.train_T == 0.4
+
+
 def test_step_check_passes_at_the_paper_gains_on_a_short_run(setup):
     lc, spec, ev, theta0, plants = setup
     chk = sc.step_check(lc.case, PARAM, CFG, sc.Settings(), theta0, plants)
@@ -315,6 +373,7 @@ def test_the_joint_rank_test_fails_a_step_far_above_every_nudge_and_is_the_plain
     ({"stiffness": 3.0}, "tuning.stiffness"), ({"alpha": float("nan")}, "tuning.alpha"), ({"rounds": 1.5}, "tuning.rounds"),
     ({"popsize": 0}, "tuning.popsize"), ({"solver": "bfgs"}, "tuning.solver"), ({"sigma": 0.0}, "tuning.sigma"), ({"generations": -1}, "tuning.generations"),
     ({"resolution": -1e-6}, "tuning.resolution"), ({"resolution": float("inf")}, "tuning.resolution"),
+    ({"horizon": -1.0}, "tuning.horizon"), ({"horizon": float("nan")}, "tuning.horizon"),
 ])
 def test_a_bad_setting_is_refused_naming_the_key(kw, key):
     with pytest.raises(CaseError, match=key.replace(".", r"\.")):

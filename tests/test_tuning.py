@@ -387,7 +387,7 @@ def test_the_scenario_method_runs_on_a_rig_case_cost_only(tmp_path):
     assert tcfg.plan(None, "spc", rig=True).method == "adam"  # the rig's default is unchanged
     assert tcfg.plan(None, "spc").method == "scenario"
     plan = tcfg.plan({"method": "scenario"}, "spc", rig=True)
-    assert plan.settings.solver == "cma" and plan.settings.stiffness == 0.0
+    assert plan.settings.solver == "cma" and plan.settings.stiffness == 0.0 and plan.settings.horizon == 0.0
     with pytest.raises(CaseError, match="tuning.stiffness"):
         tcfg.plan({"method": "scenario", "stiffness": 2.0}, "spc", rig=True)
     case = _rig_case(tmp_path, '[tuning]\nmethod = "scenario"\nsamples = 2\npool = 4\nheldout = 4\nrounds = 1\n'
@@ -427,18 +427,24 @@ def test_the_printout_says_when_the_run_stopped_with_pool_plants_outside_its_con
            "dt_fine": 6.25e-5, "n": 4, "passed": True}
     rounds = [{"pool_violating": 37, "pool_hmax": 0.073, "pool_hmax_by": {"e1": -2.6, "stiffness": 0.073}}]
     settings = SimpleNamespace(rounds=4, pool=1000, dt_tol=0.01)
-    loaded = SimpleNamespace(rig=None, config=SimpleNamespace(dt=2.5e-4), controller="spc")
+    loaded = SimpleNamespace(rig=None, config=SimpleNamespace(dt=2.5e-4, T=20.0), controller="spc")
 
-    def printed(done: bool) -> list:
-        res = SimpleNamespace(step_checks=[chk], heldout={}, eval_dt=2.5e-4, train_dt=2.5e-4,
-                              state=SimpleNamespace(refinements=[], rounds=rounds, done=done))
+    def printed(done: bool, start="note: the run stopped", train_T=20.0, late=()) -> list:
+        res = SimpleNamespace(step_checks=[chk], heldout={}, eval_dt=2.5e-4, train_dt=2.5e-4, train_T=train_T,
+                              state=SimpleNamespace(refinements=[], rounds=rounds, done=done, late=list(late)))
         lines = []
         _print_heldout(res, settings, loaded, lambda *t: lines.append(" ".join(t)))
-        return [ln for ln in lines if ln.startswith("note: the run stopped")]
+        return [ln for ln in lines if ln.startswith(start)]
 
     note = printed(done=False)
     assert len(note) == 1 and "37 of the pool's 1000 plants" in note[0] and "on stiffness" in note[0]
     assert printed(done=True) == []
+    # the rounds' horizon and the late check are said too, and nothing about them when the rounds ran 20 s
+    late = [{"round": 2, "T": 5.0, "T_new": 10.0, "plants": 1}]
+    notes = printed(done=True, start="note:", train_T=10.0, late=late)
+    assert any("after round 2, 1 pool plants" in n and "ran 10 s from then on" in n for n in notes), notes
+    assert any("the rounds ran 10 s" in n and "the case's 20 s" in n for n in notes), notes
+    assert printed(done=True, start="note:") == []
 
 
 def test_the_gauss_newton_solver_and_explore_are_checked_before_anything_runs():

@@ -75,6 +75,7 @@ def plan(raw: dict | None, controller: str, *, steps=None, samples=None, rig: bo
         if raw["solver"] == "gn":
             raise CaseError(scenario.GN_ON_RIG)
         raw.setdefault("stiffness", 0.0)
+        raw.setdefault("horizon", 0.0)  # the case's: the short horizon was measured on the simulation only
         if raw["stiffness"] != 0:
             raise CaseError(f"tuning.stiffness = {raw['stiffness']!r}: on a [rig] case it must be 0 (the rig's "
                             "controller is sampled at rig.Ts; the continuous loop's fastest mode does not bound it)")

@@ -34,7 +34,12 @@ The loop, a few named functions on one typed :class:`State`:
 * :func:`phase2` — SLSQP on F with every h ≤ 0 and their Jacobians, in the trust box around it.
 * :func:`cut` — the result on a large pool (cost only, vmapped chunks); the most violating pool
   plants join S (cutting planes); stop when none violates.
-* :func:`step_check` — the result at a quarter of the step; :func:`heldout` — an independent sample.
+* :func:`late_check` — where the rounds run a shorter horizon than the case's (``horizon``, 5 s: a quarter
+  of the cost, the same rough plants as at 20 s, docs/decisions.md §22), the pool once more at the
+  case's horizon when a round finds it clean; plants
+  that leave kb or the barrier only later join S, and the rounds' horizon doubles.
+* :func:`step_check` — the result at a quarter of the step; :func:`heldout` — an independent sample;
+  both at the case's own horizon.
 
 Values and Jacobians of every plant's residual and constraints come from one vmapped, jit-compiled
 forward-mode pass (``jax.jvp`` vmapped over the basis, as ``jax.jacfwd(…, has_aux=True)`` builds it,
@@ -67,6 +72,7 @@ from jax.flatten_util import ravel_pytree
 
 from phajax import uncertainty as unc
 from phajax.batches import metrics_fn, noise_keys
+from phajax.case import default_window
 from phajax.errors import CaseError
 from phajax.rig.case import RigSetup
 from phajax.simulate import SimConfig, init, prepare, rhs, simulate
@@ -148,6 +154,9 @@ class Settings:
     nudges: int = 19  # the step check's chaos floor: invisible mass nudges (19: a joint rank test at 5 %; 0: none)
     ascent: int = 0  # worst-plant search: the most active pool plants ascended by gradient per round (0: off)
     ascent_steps: int = 4  # normalised gradient steps on the plant parameters (in the box's unit coordinates)
+    horizon: float = 5.0  # [s] the rounds' runs last this long, their window its last fifth (case.default_window);
+    # the step check and the held-out check run the case's own horizon. 0, or a horizon ≥ the case's: the case's
+    # (docs/scenario_tuning.md, "A short training horizon"; a [rig] case defaults to 0)
     bursts: float | None = None  # μ [1/s]: the loop's burst statistic ≤ μ on every scenario (SimConfig.bursts:
     # the smooth max over the window of a 0.2 s running FTLE; None, the default: off; docs/scenario_tuning.md, "Roughness is bursts, and a constraint on them")
 
@@ -171,6 +180,7 @@ class Settings:
         for k in ("box", "step_box", "dt_tol", "sigma", "sigma_min", "sigma_phase2", "fd_step", "radius"):
             _finite(k, getattr(self, k), 0.0, low_open=True)
         _finite("slack", self.slack, 0.0, 1.0)
+        _finite("horizon", self.horizon, 0.0)
         if self.bursts is not None:
             _finite("bursts", self.bursts)
         _finite("ftol", self.ftol, 0.0, low_open=True)
@@ -200,6 +210,26 @@ def at_step(config, dt: float):
 
 
 # --- plants ------------------------------------------------------------------------------------------
+
+
+def training_config(config, settings: Settings, horizon: float | None = None):
+    """The rounds' runs: ``config`` shortened to ``tuning.horizon`` (or ``horizon``, where the late check
+    lengthened it) with the window rule of :func:`phajax.case.default_window` (the paper's 16–20 s
+    becomes 4–5 s at 5 s); ``config`` itself when the horizon is 0 or not shorter than the case's."""
+    sim = config.config if isinstance(config, RigSetup) else config
+    h = settings.horizon if horizon is None else horizon
+    if h <= 0 or h >= sim.T:
+        return config
+    try:
+        short = dataclasses.replace(sim, T=h, window=default_window(h, sim.window))
+    except ValueError as e:
+        raise CaseError(f"tuning.horizon = {h!r}: the training runs would be invalid ({e})") from None
+    return dataclasses.replace(config, config=short) if isinstance(config, RigSetup) else short
+
+
+def horizon_of(config) -> float:
+    """The horizon [s] of a run: a simulation's T, or the rig's."""
+    return (config.config if isinstance(config, RigSetup) else config).T
 
 
 def plant_values(spec: unc.Spec | None, seed_offset: int, idx, rig: RigSetup | None = None) -> dict:
@@ -582,7 +612,8 @@ class Counter:
     value_calls: int = 0
     jac_calls: int = 0
     jac_ratio: float = float("nan")
-    weight: int = 1  # plant-runs at the case's step per plant-run at the training step (4 per refinement)
+    weight: float = 1.0  # runs of the case (its step and horizon) per plant-run of the rounds: 4 per refinement,
+    # times the rounds' horizon over the case's (a 5 s run of a 20 s case counts a quarter)
 
     def sim_equivalents(self) -> float:
         r = self.jac_ratio if math.isfinite(self.jac_ratio) else 7.0
@@ -609,6 +640,8 @@ class State:
     rounds: list = field(default_factory=list)  # one entry per cutting-plane round
     dt: float = 0.0  # the training step (0: the case's); a quarter of it after each refinement
     refinements: list = field(default_factory=list)  # the round checks that refined it
+    T: float = 0.0  # the rounds' horizon (0: tuning.horizon's); doubled by each late check that finds plants
+    late: list = field(default_factory=list)  # the late checks that lengthened it
 
     def save(self, path: Path, meta: dict):
         d = dataclasses.asdict(self)
@@ -1005,6 +1038,25 @@ def cut(ev: Evaluator, theta, pool: dict, in_set: np.ndarray, settings: Settings
     return pm, hmax, pick
 
 
+def late_check(ev_case: Evaluator, theta, pool: dict, in_set: np.ndarray, settings: Settings, counter: Counter):
+    """The pool at the case's own horizon, where the rounds run a shorter one and found the pool clean:
+    the plants whose exact peak |e1|/kb or |s|/ρ passes 1 − margin, or that diverge, later than the
+    rounds see. Returns (their count, the ``add`` worst of them not in S, the largest log(peak/(1 − margin))).
+
+    Exact peaks, not the constraints' p-norms: ‖x‖₁₆ over the samples grows with the run's length
+    (by up to 4^(1/16) = 1.09 from 5 to 20 s for a stationary x) where the peak does not, so the
+    p-norm would call every plant near its margin late."""
+    pm = ev_case.pool(theta, pool, settings.chunk)
+    counter.value_plants += _n(pool)  # at the case's horizon and the case's step: one run each
+    counter.value_calls += math.ceil(_n(pool) / settings.chunk)
+    peak = np.maximum(pm["peak_e1"] / ev_case.kb, pm["s_ratio"])
+    hs = np.where(pm["finite"], np.log(np.maximum(peak, 1e-300) / (1.0 - settings.margin)), NONFINITE_H)
+    bad = hs > 0
+    order = np.argsort(-hs, kind="stable")
+    pick = [int(i) for i in order if bad[i] and not in_set[i]][: settings.add]
+    return int(bad.sum()), pick, float(hs.max())
+
+
 def box(spec: unc.Spec) -> dict:
     """The uncertainty box {key: (low, high)}: uniform at its ends, normal at ±4 sd (its truncation),
     lognormal at ±4 sd of ln; fixed keys are left out (nothing to search)."""
@@ -1175,7 +1227,8 @@ def step_check(case, param, config, settings: Settings, theta, plants: dict) -> 
         per = np.abs(a["ise"] - b["ise"]) / np.abs(b["ise"])
     worst = max(rel.values())
     same = all(sa[k] == sb[k] for k in ("violated", "breached", "nonfinite"))
-    return {"dt": step_of(config), "dt_fine": step_of(fine), "n": _n(plants), "rel_change": rel, "worst": worst,
+    return {"dt": step_of(config), "dt_fine": step_of(fine), "T": horizon_of(config), "n": _n(plants),
+            "rel_change": rel, "worst": worst,
             "nudges": settings.nudges, "chaos_floor": floor, "allowed": allowed,
             "worst_over_allowed": max(rel[k] / allowed[k] for k in STEP_METRICS),
             "counts_coarse": {k: sa[k] for k in ("violated", "breached", "nonfinite")},
@@ -1254,19 +1307,22 @@ class Result:
     wall_s: float
     scenario_bound: dict | None = None  # Campi–Garatti compression bound, where the run allows it
     train_dt: float = 0.0  # the step the last round solved at: the case's, or finer where a round check refined it
+    train_T: float = 0.0  # the rounds' horizon [s] (tuning.horizon, or the case's); the checks run the case's
 
 
-def bound_for(st: State, n_set: int, pool: int, settings: Settings) -> dict | None:
+def bound_for(st: State, n_set: int, pool: int, settings: Settings, horizon: float | None = None) -> dict | None:
     """The scenario-theory bound for a finished run: the result satisfies all n = |S0| + pool i.i.d.
     scenarios (the pool's last pass found none violating) and the run is reproduced from the k plants
     of S (running it with the pool cut to the added plants picks the same plants in the same rounds,
     the solvers being deterministic). None when that does not hold: the run stopped with pool
-    plants violating, or the worst-plant search added plants that are not i.i.d. draws."""
+    plants violating, or the worst-plant search added plants that are not i.i.d. draws. ``horizon``: the
+    rounds' runs [s], whose constraints it bounds (with a training horizon shorter than the case's, the
+    event on those runs, not on the case's)."""
     if not st.done or st.found or pool == 0 or n_set <= 1:
         return None
     n, k = n_set + pool, n_set + len(st.added)
     return {"n": n, "k": k, "beta": 0.05, "epsilon": compression_bound(n, k, 0.05),
-            "kind": "compression (Campi & Garatti 2018; Margellos, Prandini & Lygeros 2015)"}
+            "kind": "compression (Campi & Garatti 2018; Margellos, Prandini & Lygeros 2015)", "horizon_s": horizon}
 
 
 def _scenarios(base: dict, pool: dict | None, st: State) -> dict:
@@ -1304,13 +1360,15 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
         say(f"[tune] resumed after round {st.round}")
     else:
         st = State(theta0=theta0.tolist(), theta=theta0.tolist(), anchors=[theta0.tolist()])
+        st.counter.weight = horizon_of(training_config(config, settings)) / horizon_of(config)
     lower, upper = theta0 - settings.box, theta0 + settings.box
     n_set = settings.samples if spec is not None and spec.dists else 1
     rig = config if isinstance(config, RigSetup) else None
     base = plant_values(spec, SET_OFFSET, np.arange(n_set), rig)
     pool = plant_values(spec, POOL_OFFSET, np.arange(settings.pool), rig) if n_set > 1 else None
     st.dt = st.dt or step_of(config)
-    run_cfg = config if st.dt == step_of(config) else at_step(config, st.dt)  # the training step
+    train = training_config(config, settings, st.T or None)  # the rounds' horizon: tuning.horizon, or the case's
+    run_cfg = train if st.dt == step_of(config) else at_step(train, st.dt)  # the training step
     ev = evaluator(case, param, run_cfg, settings, stiffness_dt=step_of(config))  # the gains keep the case's step
     counter = st.counter
     total = settings.rounds + 2
@@ -1318,8 +1376,8 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
         counter.jac_ratio = float(theta0.size + 1)  # by construction: d + 1 cost runs per plant
     if not math.isfinite(counter.jac_ratio) and settings.solver in ("slsqp", "gn"):  # no Jacobian is taken otherwise
         counter.jac_ratio = measure_jac_ratio(ev, np.asarray(st.theta), base, solver=settings.solver)
-        counter.value_plants += 3 * n_set  # the timing passes count too
-        counter.jac_plants += 3 * n_set
+        counter.value_plants += 3 * n_set * counter.weight  # the timing passes count too
+        counter.jac_plants += 3 * n_set * counter.weight
     last_pool = None  # the pool's values at the last round's result (the step check reuses them)
     while not st.done and st.round < settings.rounds:
         plants = _scenarios(base, pool, st)
@@ -1342,7 +1400,7 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
         if rc is not None and not rc["passed"]:
             st.refinements.append({"round": st.round, **rc})
             st.dt, counter.weight = rc["dt_fine"], 4 * counter.weight
-            run_cfg = at_step(config, st.dt)
+            run_cfg = at_step(train, st.dt)
             ev = evaluator(case, param, run_cfg, settings, stiffness_dt=step_of(config))
             st.anchors.pop()  # the round starts again from where it started
             say(f"[tune] round {st.round}: at dt = {rc['dt_fine']:g} s its result leaves its constraints "
@@ -1354,7 +1412,7 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
         hs = prob.vals(theta)["h"]
         row = {"round": st.round, "set_size": prob.n, "set_hmax": prob.hmax(theta), "set_f": prob.f(theta),
                "set_hmax_by": dict(zip(ev.constraint_names, hs.max(axis=0).tolist())),
-               "nonfinite_tangents": prob.nonfinite_tangents, "dt": st.dt, "round_check": rc}
+               "nonfinite_tangents": prob.nonfinite_tangents, "dt": st.dt, "T": horizon_of(train), "round_check": rc}
         if pool is not None:
             in_set = np.zeros(settings.pool, bool)
             in_set[st.added] = True
@@ -1377,6 +1435,23 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
                     st.found = {k: list(st.found.get(k, [])) + [float(x) for x in got[k]] for k in got}
                 row.update(ascent_hmax=float(hv.max()), ascent_found=n_found)
             st.done = row["pool_violating"] == 0 and row["set_hmax"] <= 0 and n_found == 0
+            if st.done and horizon_of(train) < horizon_of(config):
+                # the rounds' horizon is shorter than the case's: does a plant leave kb or the barrier later?
+                ev_case = evaluator(case, param, at_step(config, st.dt), settings, stiffness_dt=step_of(config))
+                n_late, late_pick, late_h = late_check(ev_case, theta, pool, in_set, settings, counter)
+                row.update(late_plants=n_late, late_hmax=late_h, late_added=late_pick)
+                if n_late:  # they join S, and the rounds run twice as long from the next one on
+                    t_old, t_new = horizon_of(train), min(2 * horizon_of(train), horizon_of(config))
+                    st.late.append({"round": st.round, "T": t_old, "T_new": t_new, "plants": n_late,
+                                    "hmax": late_h, "added": late_pick})
+                    st.added = st.added + [i for i in late_pick if i not in st.added]
+                    st.T, st.done = t_new, False
+                    counter.weight *= t_new / t_old
+                    train = training_config(config, settings, t_new)
+                    run_cfg = at_step(train, st.dt)
+                    ev = evaluator(case, param, run_cfg, settings, stiffness_dt=step_of(config))
+                    say(f"[tune] round {st.round}: {n_late} pool plants leave kb or the barrier within the case's "
+                        f"{horizon_of(config):g} s but not within {t_old:g} s; the rounds run {t_new:g} s from now on")
         else:
             st.done = True
         row.update(gains=gains_dict(param, theta, ev), sim_equivalents=counter.sim_equivalents(),
@@ -1403,7 +1478,8 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
             counter.value_plants += settings.pool * counter.weight
         top = np.argsort(-pm["h"].max(axis=1), kind="stable")[: settings.check_plants]
         chk_plants = _cat(plants, _take(pool, top))
-    checks, cfg = [], run_cfg
+    # the step check and the held-out check run the case's own horizon, at the step the rounds ended at
+    checks, cfg = [], config if st.dt == step_of(config) else at_step(config, st.dt)
     for _ in range(1 + settings.refine - len(st.refinements)):  # the reported numbers are taken where they have converged
         chk = step_check(case, param, cfg, settings, theta, chk_plants)
         counter.value_plants += round((5 + settings.nudges) * chk["n"] * step_of(config) / step_of(cfg))
@@ -1426,5 +1502,6 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
     if progress:
         progress(total, total, "held-out check")
     return Result(theta, theta0, gains_dict(param, theta, ev), st, checks, held, step_of(eval_cfg), _n(plants),
-                  time.time() - t_start, bound_for(st, n_set, settings.pool if pool is not None else 0, settings),
-                  train_dt=st.dt)
+                  time.time() - t_start, bound_for(st, n_set, settings.pool if pool is not None else 0, settings,
+                            horizon_of(train)),
+                  train_dt=st.dt, train_T=horizon_of(train))
