@@ -555,7 +555,8 @@ def _print_heldout(res, s, loaded, say=print):
     from tuning.scenario import horizon_of, step_of
 
     chk = res.step_checks[-1]
-    dt0 = step_of(loaded.rig if loaded.rig is not None else loaded.config)
+    target = loaded.rig if loaded.rig is not None else loaded.config  # the virtual rig, or the simulation
+    dt0, case_T = step_of(target), horizon_of(target)
     for r in res.state.refinements:
         say(f"note: round {r['round']}'s result left its constraints at dt = {r['dt_fine']:g} s (largest h "
             f"{max(r['hmax_by'].values()):.3g} against {r['limit']:.3g}: the integrator's doing at dt = {r['dt']:g} s), "
@@ -573,7 +574,6 @@ def _print_heldout(res, s, loaded, say=print):
         why = ("the step the last rounds were solved at" if res.eval_dt == res.train_dt
                else f"at dt = {res.train_dt:g} s they move by more than {s.dt_tol:.0%}")
         say(f"note: the numbers below are at dt = {res.eval_dt:g} s, {where}; {why}")
-    case_T = horizon_of(loaded.rig if loaded.rig is not None else loaded.config)
     for lt in res.state.late:
         say(f"note: after round {lt['round']}, {lt['plants']} pool plants left kb or the barrier (or diverged) within "
             f"the case's {case_T:g} s but not within the rounds' {lt['T']:g} s; they joined the scenario set and the "
@@ -616,8 +616,7 @@ def _print_heldout(res, s, loaded, say=print):
             "of the default case (docs/scenario_tuning.md)")
     b = res.scenario_bound
     if b:
-        runs = (f" on the rounds' {b['horizon_s']:g} s runs" if b.get("horizon_s") and b["horizon_s"] != horizon_of(
-            loaded.rig if loaded.rig is not None else loaded.config) else "")
+        runs = f" on the rounds' {b['horizon_s']:g} s runs" if b.get("horizon_s") and b["horizon_s"] != case_T else ""
         say(f"scenario bound: the tuned gains satisfy all {b['n']} i.i.d. training and pool plants{runs} and are "
             f"reproduced from {b['k']} of them, so their violation probability{runs and ' there'} is <= "
             f"{b['epsilon']:.3g} at 95 % (compression bound, no convexity needed; the held-out interval above is "

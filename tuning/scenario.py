@@ -1444,7 +1444,7 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
                     t_old, t_new = horizon_of(train), min(2 * horizon_of(train), horizon_of(config))
                     st.late.append({"round": st.round, "T": t_old, "T_new": t_new, "plants": n_late,
                                     "hmax": late_h, "added": late_pick})
-                    st.added = st.added + [i for i in late_pick if i not in st.added]
+                    st.added = st.added + late_pick  # (late_check picks only plants not yet in S)
                     st.T, st.done = t_new, False
                     counter.weight *= t_new / t_old
                     train = training_config(config, settings, t_new)
