@@ -7,8 +7,10 @@ TUNE_DIR is a finished ``phajax tune`` run of CASE (default: the README's main j
 scenario set it ended on. CMA-ES (the ``cma`` package) minimises the same measure F on the same random training plants,
 subject to the same constraints on the same final scenario set, from the same start, ranking feasible
 candidates by F ahead of every infeasible one (by its violation Σ max(h + slack, 0)²); a population
-is one vmapped call. A candidate on n plants counts n simulation-equivalents, the tuner's own count
-is read from its history (its Jacobian passes at their measured ratio). CMA-ES gets ``--budget``
+is one vmapped call. The problem is posed at the run's training horizon and step (``train_T``,
+``train_dt`` in its history: the rounds' 5 s by default, not the case's 20 s), and a candidate on n
+plants counts n simulation-equivalents times that run's cost in case runs (T/T_case · dt_case/dt), as
+the tuner counts its own. The tuner's count is read from its history (its Jacobian passes at their measured ratio). CMA-ES gets ``--budget``
 times the tuner's simulation-equivalents. Writes ``cma.json`` (best feasible F after each generation,
 with sim-eq and wall time), ``vs_sims.png`` and ``vs_wall.png`` (log axes), and prints the summary.
 Issue 12's target: the tuner within 1 % of CMA-ES's final F using ≤ 1/10 of its budget.
@@ -45,13 +47,19 @@ def problem(tune_dir: Path, case: str | None = None):
     plants = sc._cat(base, sc._take(pool, np.asarray(st["added"], int))) if st["added"] else base
     if st["found"]:
         plants = sc._cat(plants, {k: np.asarray(st["found"][k]) for k in plants})
-    ev = sc.evaluator(lc.case, param, lc.config, s)
+    # the problem the rounds solved: the training horizon (tuning.horizon, or where the late check took it)
+    # and the training step (the case's, or finer where a round check refined it)
+    run_cfg = sc.training_config(lc.config, s, hist.get("train_T") or None)
+    if hist.get("train_dt") and hist["train_dt"] != sc.step_of(run_cfg):
+        run_cfg = sc.at_step(run_cfg, hist["train_dt"])
+    ev = sc.evaluator(lc.case, param, run_cfg, s, stiffness_dt=sc.step_of(lc.config))
+    weight = sc.horizon_of(run_cfg) / sc.horizon_of(lc.config) * sc.step_of(lc.config) / sc.step_of(run_cfg)
     prob = sc.SetProblem(ev, plants, s, sc.Counter(), n_obj=s.samples)
     if "theta" not in st:  # a run written before θ was: from the start (the case's gains) and the last gains
         g = type(lc.case.gains)(**{k: np.asarray(v) for k, v in hist["rounds"][-1]["gains"].items()})
         st["theta0"] = param.from_gains(lc.case.gains, ev.kb, ev.e1_0)
         st["theta"] = param.from_gains(g, ev.kb, ev.e1_0)
-    return prob, np.asarray(st["theta0"], float), np.asarray(st["theta"], float), s, hist
+    return prob, np.asarray(st["theta0"], float), np.asarray(st["theta"], float), s, hist, weight
 
 
 def run(tune_dir, budget: float = 10.0, popsize: int = 16, seed: int = 0, sigma: float = 1.0, out=None, say=print,
@@ -59,7 +67,7 @@ def run(tune_dir, budget: float = 10.0, popsize: int = 16, seed: int = 0, sigma:
     import cma
 
     tune_dir = Path(tune_dir)
-    prob, theta0, theta_t, s, hist = problem(tune_dir, case)
+    prob, theta0, theta_t, s, hist, weight = problem(tune_dir, case)
     tuner_sims = float(hist["work"]["sim_equivalents"])
     tuner_f, tuner_h = prob.f(theta_t), prob.hmax(theta_t)
     limit = budget * tuner_sims
@@ -71,7 +79,7 @@ def run(tune_dir, budget: float = 10.0, popsize: int = 16, seed: int = 0, sigma:
     while sims < limit:
         pop = np.asarray(es.ask())
         v, f, _ = prob.many(pop)
-        sims += prob.n * len(pop)
+        sims += prob.n * len(pop) * weight  # a run of the training horizon and step, in case runs
         rank = np.where(v > 0, 1e3 + v, f)
         es.tell(list(pop), rank.tolist())
         ok = v == 0

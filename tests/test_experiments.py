@@ -243,14 +243,18 @@ def test_scenario_vs_cma_short_compares_on_the_tuners_own_problem(tmp_path):
     case = tmp_path / "c.toml"
     case.write_text('[sim]\nT = 0.2\nwindow = [0.1, 0.2]\n[uncertainty]\nseed = 5\n'
                     'm = { dist = "uniform", low = 6.4, high = 9.6 }\n[tuning]\nsamples = 2\npool = 8\nrounds = 1\n'
-                    'maxiter = 2\nchunk = 8\nheldout = 0\ncheck_plants = 0\nrefine = 0\n')
+                    'maxiter = 2\nchunk = 8\nheldout = 0\ncheck_plants = 0\nrefine = 0\nhorizon = 0.1\n')
     assert cli_main(["tune", str(case), "--out", str(tmp_path / "t"), "--quiet"]) == 0
+    hist = json.loads((tmp_path / "t" / "history.json").read_text())
+    assert hist["train_T"] == pytest.approx(0.1)
     res = scenario_vs_cma.main([str(tmp_path / "t"), "--case", str(case), "--budget", "2", "--popsize", "4",
                                 "--out", str(tmp_path / "cma")])
     rows = res["cma"]["rows"]
     assert rows[-1]["sims"] >= 2 * res["tuner"]["sims"] > 0
     assert all(a["best_f"] >= b["best_f"] for a, b in zip(rows, rows[1:]))  # best so far never worsens
     assert np.isfinite(res["tuner"]["f"]) and res["tuner"]["hmax"] <= 0  # the tuner's end point is feasible
+    # the problem is the one the rounds solved, on their 0.1 s horizon, not the case's 0.2 s
+    assert res["tuner"]["f"] == pytest.approx(hist["rounds"][-1]["set_f"], rel=1e-9, abs=1e-9)
     assert (tmp_path / "cma" / "vs_sims.png").exists() and (tmp_path / "cma" / "vs_wall.png").exists()
 
 
