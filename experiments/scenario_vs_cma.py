@@ -1,6 +1,6 @@
 """The scenario tuner against CMA-ES on the same constrained problem, by simulation-equivalents.
 
-    python -m experiments.scenario_vs_cma TUNE_DIR [--case CASE.toml] [--budget 10] [--popsize 16] [--seed 0] [--out DIR]
+    python -m experiments.scenario_vs_cma TUNE_DIR [--case CASE.toml] [--budget 10] [--popsize 16] [--seed 0] [--adam] [--out DIR]
 
 TUNE_DIR is a finished ``phajax tune`` run of CASE (default: the README's main job,
 ``phajax/cases/paper_sim_uncertain.toml``); its ``history.json`` names the start, the result and the
@@ -14,11 +14,14 @@ the tuner counts its own. The tuner's count is read from its history (its Jacobi
 times the tuner's simulation-equivalents. Writes ``cma.json`` (best feasible F after each generation,
 with sim-eq and wall time), ``vs_sims.png`` and ``vs_wall.png`` (log axes), and prints the summary.
 Issue 12's target: the tuner within 1 % of CMA-ES's final F using ≤ 1/10 of its budget.
+``--adam`` adds the old Adam tuner (:func:`adam_leg`) at the scenario tuner's budget, its iterates
+scored on the same problem.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -63,7 +66,7 @@ def problem(tune_dir: Path, case: str | None = None):
 
 
 def run(tune_dir, budget: float = 10.0, popsize: int = 16, seed: int = 0, sigma: float = 1.0, out=None, say=print,
-        case: str | None = None):
+        case: str | None = None, adam: bool = False):
     import cma
 
     tune_dir = Path(tune_dir)
@@ -100,6 +103,8 @@ def run(tune_dir, budget: float = 10.0, popsize: int = 16, seed: int = 0, sigma:
     res["cma_at_tuner_budget"] = cma_at(tuner_sims)
     res["gap_to_cma_final"] = tuner_f - best_f  # F is a mean log ISE: a gap of 0.01 is 1 % in ISE
     res["cma_sims_to_match_tuner"] = next((r["sims"] for r in rows if r["best_f"] <= tuner_f), None)
+    if adam:  # the old tuner at the scenario tuner's own budget
+        res["adam"] = adam_leg(prob, theta0, tuner_sims, case, say=say)
     if out:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
@@ -107,6 +112,78 @@ def run(tune_dir, budget: float = 10.0, popsize: int = 16, seed: int = 0, sigma:
         plot(res, out)
     say(json.dumps({k: v for k, v in res.items() if k != "cma"} | {"cma_best_f": best_f}, indent=1))
     return res
+
+
+class _Spent(Exception):
+    """The Adam leg's budget is spent (raised from its evaluation callback to stop the run)."""
+
+
+def adam_leg(prob, theta0, budget: float, case: str | None = None, steps: int = 10_000, say=print) -> dict:
+    """The old Adam tuner (:mod:`tuning.optimize`, its defaults: 4 training plants, 20 s runs, its own
+    penalised objective) from the same start, stopped when its simulation-equivalents reach ``budget``.
+    Each iterate it takes a gradient at is then scored on the scenario problem ``prob`` (F and the
+    constraints on the same final set; the scoring is not counted). A cost pass on n plants counts n
+    sim-eq, a value + gradient n times its measured cost ratio (as the scenario tuner counts its
+    Jacobians); ``steps`` and ``patience`` are set so that the budget, not the schedule, ends it."""
+    import tempfile
+
+    import jax.numpy as jnp
+
+    from tuning import config as tcfg
+    from tuning import optimize
+
+    lc = load(case or case_file("paper_sim_uncertain"))
+    param, obj, st = tcfg.parse({"steps": steps, "patience": steps}, lc.controller)
+    train0 = optimize.Problem(lc, param, obj, st.samples, 0, st.grad)
+    gains0 = param.to_gains(jnp.asarray(theta0), train0.kb, train0.e1_0)
+    lc = dataclasses.replace(lc, case=dataclasses.replace(lc.case, gains=gains0))
+    problems = optimize.Problems()
+    train = problems.get(lc, param, obj, st.samples, 0, st.grad, st.secant_h)
+    train.set_scale(jnp.asarray(theta0))
+    th = jnp.asarray(theta0)
+    best = {}
+    for kind in ("cost", "vg"):  # compiled, then timed: best of 3
+        fn = train.cost if kind == "cost" else train.value_and_grad
+        jax_block(fn(th))
+        ts = []
+        for _ in range(3):
+            t = time.perf_counter()
+            jax_block(fn(th))
+            ts.append(time.perf_counter() - t)
+        best[kind] = min(ts)
+    ratio = best["vg"] / best["cost"]
+    log = {"sims": 0.0, "iterates": []}
+    t0 = time.perf_counter()
+
+    def on_eval(problem, kind, theta, out):
+        log["sims"] += problem.n * (ratio if kind == "vg" else 1.0)
+        if kind == "vg" and problem.role == 0:
+            log["iterates"].append((log["sims"], time.perf_counter() - t0, np.asarray(theta, float)))
+        if log["sims"] >= budget:
+            raise _Spent
+
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            optimize.tune(lc, param, obj, st, Path(tmp), on_eval=on_eval, problems=problems)
+            stopped = "schedule"
+        except _Spent:
+            stopped = "budget"
+    rows, best_f = [], np.inf
+    for sims, wall, theta in log["iterates"]:
+        f, h = prob.f(theta), prob.hmax(theta)
+        if h <= 0 and f < best_f:
+            best_f = float(f)
+        rows.append({"sims": sims, "wall_s": wall, "f": float(f), "hmax": float(h), "best_f": best_f})
+    say(f"[adam] {len(rows)} iterates, {log['sims']:.0f} sim-eq (value+gradient {ratio:.2f}x a cost pass), "
+        f"best feasible F {best_f:.4g}, stopped by the {stopped}")
+    return {"rows": rows, "best_f": best_f, "vg_ratio": ratio, "stopped": stopped, "samples": st.samples,
+            "T": float(lc.config.T)}
+
+
+def jax_block(x):
+    import jax
+
+    return jax.block_until_ready(x)
 
 
 def plot(res, out: Path):
@@ -119,6 +196,9 @@ def plot(res, out: Path):
         fig, ax = ps.figure()
         if rows:
             ax.plot([r[key] for r in rows], [np.exp(r["best_f"]) for r in rows], label="CMA-ES (best feasible)")
+        arows = [r for r in res.get("adam", {}).get("rows", []) if np.isfinite(r["best_f"])]
+        if arows:
+            ax.plot([r[key] for r in arows], [np.exp(r["best_f"]) for r in arows], label="Adam (best feasible)")
         t = res["tuner"]
         ax.plot([t["sims" if key == "sims" else "wall_s"]], [np.exp(t["f"])], "o", label="scenario tuner (end)")
         ax.set_xscale("log")
@@ -139,8 +219,9 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--sigma", type=float, default=1.0)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--adam", action="store_true", help="also the old Adam tuner at the scenario tuner's budget")
     a = ap.parse_args(argv)
-    return run(a.tune_dir, a.budget, a.popsize, a.seed, a.sigma, a.out, case=a.case)
+    return run(a.tune_dir, a.budget, a.popsize, a.seed, a.sigma, a.out, case=a.case, adam=a.adam)
 
 
 if __name__ == "__main__":

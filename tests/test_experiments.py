@@ -248,7 +248,7 @@ def test_scenario_vs_cma_short_compares_on_the_tuners_own_problem(tmp_path):
     hist = json.loads((tmp_path / "t" / "history.json").read_text())
     assert hist["train_T"] == pytest.approx(0.1)
     res = scenario_vs_cma.main([str(tmp_path / "t"), "--case", str(case), "--budget", "2", "--popsize", "4",
-                                "--out", str(tmp_path / "cma")])
+                                "--adam", "--out", str(tmp_path / "cma")])
     rows = res["cma"]["rows"]
     assert rows[-1]["sims"] >= 2 * res["tuner"]["sims"] > 0
     assert all(a["best_f"] >= b["best_f"] for a, b in zip(rows, rows[1:]))  # best so far never worsens
@@ -256,6 +256,14 @@ def test_scenario_vs_cma_short_compares_on_the_tuners_own_problem(tmp_path):
     # the problem is the one the rounds solved, on their 0.1 s horizon, not the case's 0.2 s
     assert res["tuner"]["f"] == pytest.approx(hist["rounds"][-1]["set_f"], rel=1e-9, abs=1e-9)
     assert (tmp_path / "cma" / "vs_sims.png").exists() and (tmp_path / "cma" / "vs_wall.png").exists()
+    # the old Adam tuner at the scenario tuner's budget, its iterates scored on the same problem
+    adam = res["adam"]
+    assert adam["rows"] and adam["stopped"] == "budget" and adam["vg_ratio"] > 0
+    sims = [r["sims"] for r in adam["rows"]]
+    assert sims == sorted(sims) and sims[-1] <= res["tuner"]["sims"] + adam["vg_ratio"] * adam["samples"]
+    assert all(a["best_f"] >= b["best_f"] for a, b in zip(adam["rows"], adam["rows"][1:]))
+    assert adam["rows"][0]["f"] == pytest.approx(scenario_vs_cma.problem(tmp_path / "t", str(case))[0].f(
+        np.asarray(json.loads((tmp_path / "t" / "history.json").read_text())["theta0"])), rel=1e-6)
 
 
 @pytest.mark.slow  # a study's or benchmark's smoke run (10-28 s): out of CI for the suite's time
