@@ -450,3 +450,40 @@ def test_gauss_newton_short_compares_both_solvers_from_one_point(tmp_path):
     assert all(np.isfinite(r["second_difference"]) and np.isfinite(r["model(+t) - F"]) for r in cur["rows"])
     with pytest.raises(SystemExit):
         gauss_newton.main(["--T", "0"])
+
+
+@pytest.mark.slow  # a study's smoke run (about 80 s): out of CI for the suite's time
+def test_cma_cutting_planes_ends_on_a_point_feasible_on_its_final_set(tmp_path):
+    from experiments import cma_cutting_planes as cp
+    from phajax import case as case_mod
+    from phajax import uncertainty as unc
+    from tuning import config as tcfg
+    from tuning import scenario as sc
+    from tuning.parameterisation import Parameterisation
+
+    case = tmp_path / "c.toml"
+    case.write_text('[sim]\nT = 0.4\nwindow = [0.2, 0.4]\n[uncertainty]\nseed = 5\n'
+                    'm = { dist = "uniform", low = 6.4, high = 9.6 }\n'
+                    '"friction.1" = { dist = "uniform", low = 35.0, high = 65.0 }\n'
+                    '[tuning]\nsamples = 2\npool = 16\nchunk = 8\nheldout = 8\ncheck_plants = 2\nhorizon = 0.2\nnudges = 3\n')
+    res = cp.main(["--case", str(case), "--budget", "60", "--every", "2", "--patience", "4", "--popsize", "4",
+                   "--heldout", "8", "--out", str(tmp_path / "cp")])
+    assert res["stop"] in ("budget", "converged") and res["generations"] == len(res["rows"])
+    assert res["stop"] == "converged" or res["work"]["sim_equivalents"] >= 60
+    # the final scenario set: the training plants and every pool plant a cut added; the incumbent is
+    # feasible there (with the tuner's slack) and its F is the one reported
+    lc = case_mod.parse(case_mod.read_case(case))
+    s = tcfg.plan(case_mod.read_case(case).get("tuning"), "spc").settings
+    spec = unc.parse(lc.uncertainty, lc.case)
+    added = [i for c in res["cuts"] for i in c["added"]]
+    S = sc.plant_values(spec, sc.SET_OFFSET, np.arange(s.samples))
+    if added:
+        S = sc._cat(S, sc._take(sc.plant_values(spec, sc.POOL_OFFSET, np.arange(s.pool)), np.asarray(added)))
+    assert sc._n(S) == res["set_size"]
+    ev = sc.evaluator(lc.case, Parameterisation("spc"), sc.training_config(lc.config, s), s,
+                      stiffness_dt=sc.step_of(lc.config))
+    v, f, _ = sc.SetProblem(ev, S, s, sc.Counter(), n_obj=s.samples).many(np.asarray(res["theta"])[None])
+    assert v[0] == 0 and f[0] == pytest.approx(res["f"], rel=1e-9)
+    assert np.all(np.abs(np.asarray(res["theta"]) - np.asarray(res["theta0"])) <= s.box + 1e-12)
+    assert set(res["heldout"]) == {"start", "tuned"} and "passed" in res["step_check"]
+    assert (tmp_path / "cp" / "result.json").exists() and (tmp_path / "cp" / "gains.toml").exists()
