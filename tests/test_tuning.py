@@ -379,16 +379,6 @@ def test_bad_scenario_tuning_input_names_the_key(table, key):
     assert key in str(err.value)
 
 
-def test_the_short_training_horizon_is_the_default_for_spc_only():
-    """5 s rounds for SPC; the case's horizon for RNC and BDC, measured worse on 5 s rounds (RNC 13.5x
-    the 20 s training's held-out median, BDC refused); a horizon the case gives wins for every law."""
-    assert tcfg.plan(None, "spc").settings.horizon == 5.0
-    assert tcfg.plan(None, "rnc").settings.horizon == 0.0
-    assert tcfg.plan(None, "bdc").settings.horizon == 0.0
-    assert tcfg.plan({"horizon": 5.0}, "rnc").settings.horizon == 5.0
-    assert tcfg.plan({"horizon": 0.0}, "spc").settings.horizon == 0.0
-
-
 @pytest.mark.slow  # 34 s on the 2-core AVX2 machine: out of CI for the suite's time (passed in the full suite at a94f616)
 def test_the_scenario_method_runs_on_a_rig_case_cost_only(tmp_path):
     """``method = "scenario"`` on a [rig] case: CMA-ES in both phases (the rig's tangents explode), no

@@ -79,10 +79,6 @@ def plan(raw: dict | None, controller: str, *, steps=None, samples=None, rig: bo
         if raw["stiffness"] != 0:
             raise CaseError(f"tuning.stiffness = {raw['stiffness']!r}: on a [rig] case it must be 0 (the rig's "
                             "controller is sampled at rig.Ts; the continuous loop's fastest mode does not bound it)")
-    if controller != "spc":
-        # the case's horizon: on 5 s rounds RNC ended 13.5x worse held out and BDC's result was refused,
-        # where 20 s training passed (docs/scenario_tuning.md, "The three laws with the horizon")
-        raw.setdefault("horizon", 0.0)
     known_keys("tuning", raw, scenario.Settings.keys() | {"bounds", "method"})
     if steps is not None:
         raw["rounds"] = steps

@@ -156,7 +156,7 @@ class Settings:
     ascent_steps: int = 4  # normalised gradient steps on the plant parameters (in the box's unit coordinates)
     horizon: float = 5.0  # [s] the rounds' runs last this long, their window its last fifth (case.default_window);
     # the step check and the held-out check run the case's own horizon. 0, or a horizon ≥ the case's: the case's
-    # (docs/scenario_tuning.md, "A short training horizon"; RNC, BDC and a [rig] case default to 0: tuning.config.plan)
+    # (docs/scenario_tuning.md, "A short training horizon"; a [rig] case defaults to 0)
     bursts: float | None = None  # μ [1/s]: the loop's burst statistic ≤ μ on every scenario (SimConfig.bursts:
     # the smooth max over the window of a 0.2 s running FTLE; None, the default: off; docs/scenario_tuning.md, "Roughness is bursts, and a constraint on them")
 
