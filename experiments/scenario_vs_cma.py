@@ -96,7 +96,10 @@ def run(tune_dir, budget: float = 10.0, popsize: int = 16, seed: int = 0, sigma:
                 Path(out).mkdir(parents=True, exist_ok=True)
                 (Path(out) / "cma_partial.json").write_text(json.dumps({"tuner_f": tuner_f, "rows": rows}))
     res = {"tuner": {"sims": tuner_sims, "f": tuner_f, "hmax": tuner_h, "wall_s": hist["rounds"][-1]["wall_s"],
-                     "set_size": prob.n},
+                     "set_size": prob.n,
+                     # each round's F on its own set then (not the final one), where the history has it
+                     "rounds": [{"sims": r["sim_equivalents"], "wall_s": r["wall_s"], "f": r["set_f"]}
+                                for r in hist["rounds"] if "sim_equivalents" in r]},
            "cma": {"budget_x": budget, "popsize": popsize, "seed": seed, "sigma": sigma, "rows": rows,
                    "best_f": best_f, "best_theta": None if best_th is None else best_th.tolist()}}
     cma_at = lambda n: min((r["best_f"] for r in rows if r["sims"] <= n), default=np.inf)  # noqa: E731
@@ -163,9 +166,9 @@ def adam_leg(prob, theta0, budget: float, case: str | None = None, steps: int = 
             raise _Spent
 
     with tempfile.TemporaryDirectory() as tmp:
-        try:
-            optimize.tune(lc, param, obj, st, Path(tmp), on_eval=on_eval, problems=problems)
-            stopped = "schedule"
+        try:  # it ends by itself only when stuck (every halving of a step breached a training plant)
+            stopped = optimize.tune(lc, param, obj, st, Path(tmp), on_eval=on_eval, problems=problems)["stopped"] \
+                or "steps"
         except _Spent:
             stopped = "budget"
     rows, best_f = [], np.inf
@@ -175,7 +178,7 @@ def adam_leg(prob, theta0, budget: float, case: str | None = None, steps: int = 
             best_f = float(f)
         rows.append({"sims": sims, "wall_s": wall, "f": float(f), "hmax": float(h), "best_f": best_f})
     say(f"[adam] {len(rows)} iterates, {log['sims']:.0f} sim-eq (value+gradient {ratio:.2f}x a cost pass), "
-        f"best feasible F {best_f:.4g}, stopped by the {stopped}")
+        f"best feasible F {best_f:.4g}, stopped: {stopped}")
     return {"rows": rows, "best_f": best_f, "vg_ratio": ratio, "stopped": stopped, "samples": st.samples,
             "T": float(lc.config.T)}
 
@@ -199,8 +202,16 @@ def plot(res, out: Path):
         arows = [r for r in res.get("adam", {}).get("rows", []) if np.isfinite(r["best_f"])]
         if arows:
             ax.plot([r[key] for r in arows], [np.exp(r["best_f"]) for r in arows], label="Adam (best feasible)")
+        # experiments.cma_cutting_planes's rows, where given: a whole run that finds its own set
+        crow = [r for r in res.get("cma_cp", {}).get("rows", []) if np.isfinite(r["best_f"])]
+        if crow:
+            ax.plot([r["sim_equivalents" if key == "sims" else "wall_s"] for r in crow],
+                    [np.exp(r["best_f"]) for r in crow], label="CMA-ES + cutting planes (whole run, its own set)")
         t = res["tuner"]
-        ax.plot([t["sims" if key == "sims" else "wall_s"]], [np.exp(t["f"])], "o", label="scenario tuner (end)")
+        if t.get("rounds"):
+            ax.plot([r[key] for r in t["rounds"]], [np.exp(r["f"]) for r in t["rounds"]], "s--", ms=4,
+                    label="scenario tuner (each round, on its set then)")
+        ax.plot([t["sims" if key == "sims" else "wall_s"]], [np.exp(t["f"])], "o", label="scenario tuner (end, final set)")
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.xaxis.set_minor_formatter(NullFormatter())
