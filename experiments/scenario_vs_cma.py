@@ -15,7 +15,8 @@ times the tuner's simulation-equivalents. Writes ``cma.json`` (best feasible F a
 with sim-eq and wall time), ``vs_sims.png`` and ``vs_wall.png`` (log axes), and prints the summary.
 Issue 12's target: the tuner within 1 % of CMA-ES's final F using ≤ 1/10 of its budget.
 ``--adam`` adds the old Adam tuner (:func:`adam_leg`) at the scenario tuner's budget, its iterates
-scored on the same problem.
+scored on the same problem. ``--cp RESULT.json`` draws a finished ``experiments.cma_cutting_planes`` run
+beside (it finds its own scenario set, so its F is on that set, not on the tuner's).
 """
 
 from __future__ import annotations
@@ -66,7 +67,7 @@ def problem(tune_dir: Path, case: str | None = None):
 
 
 def run(tune_dir, budget: float = 10.0, popsize: int = 16, seed: int = 0, sigma: float = 1.0, out=None, say=print,
-        case: str | None = None, adam: bool = False):
+        case: str | None = None, adam: bool = False, cp=None):
     import cma
 
     tune_dir = Path(tune_dir)
@@ -74,6 +75,7 @@ def run(tune_dir, budget: float = 10.0, popsize: int = 16, seed: int = 0, sigma:
     tuner_sims = float(hist["work"]["sim_equivalents"])
     tuner_f, tuner_h = prob.f(theta_t), prob.hmax(theta_t)
     limit = budget * tuner_sims
+    res_adam = adam_leg(prob, theta0, tuner_sims, case, say=say) if adam else None  # first: short, and kept if CMA-ES is cut off
     lo, hi = theta0 - s.box, theta0 + s.box
     es = cma.CMAEvolutionStrategy(theta0, sigma, {"bounds": [list(lo), list(hi)], "popsize": popsize,
                                                   "seed": 1 + seed, "verbose": -9, "tolfun": 0, "tolx": 0,
@@ -94,7 +96,8 @@ def run(tune_dir, budget: float = 10.0, popsize: int = 16, seed: int = 0, sigma:
             say(f"[cma] {sims:.0f} / {limit:.0f} sim-eq, best feasible F {best_f:.4g} (tuner {tuner_f:.4g})")
             if out:
                 Path(out).mkdir(parents=True, exist_ok=True)
-                (Path(out) / "cma_partial.json").write_text(json.dumps({"tuner_f": tuner_f, "rows": rows}))
+                (Path(out) / "cma_partial.json").write_text(json.dumps({"tuner_f": tuner_f, "rows": rows,
+                                                                         "adam": res_adam}))
     res = {"tuner": {"sims": tuner_sims, "f": tuner_f, "hmax": tuner_h, "wall_s": hist["rounds"][-1]["wall_s"],
                      "set_size": prob.n,
                      # each round's F on its own set then (not the final one), where the history has it
@@ -107,7 +110,11 @@ def run(tune_dir, budget: float = 10.0, popsize: int = 16, seed: int = 0, sigma:
     res["gap_to_cma_final"] = tuner_f - best_f  # F is a mean log ISE: a gap of 0.01 is 1 % in ISE
     res["cma_sims_to_match_tuner"] = next((r["sims"] for r in rows if r["best_f"] <= tuner_f), None)
     if adam:  # the old tuner at the scenario tuner's own budget
-        res["adam"] = adam_leg(prob, theta0, tuner_sims, case, say=say)
+        res["adam"] = res_adam
+    if cp:  # a finished experiments.cma_cutting_planes run, drawn beside (its own set and count)
+        c = json.loads(Path(cp).read_text())
+        res["cma_cp"] = {"file": str(cp), "rows": c["rows"], "f": c["f"], "set_size": c["set_size"],
+                         "sim_equivalents": c["work"]["sim_equivalents"]}
     if out:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
@@ -202,6 +209,9 @@ def plot(res, out: Path):
         arows = [r for r in res.get("adam", {}).get("rows", []) if np.isfinite(r["best_f"])]
         if arows:
             ax.plot([r[key] for r in arows], [np.exp(r["best_f"]) for r in arows], label="Adam (best feasible)")
+        elif res.get("adam"):  # said in the legend rather than left out silently
+            ax.plot([], [], " ", label=f"Adam: no feasible iterate in {len(res['adam']['rows'])} "
+                                       f"(stopped: {res['adam']['stopped']})")
         # experiments.cma_cutting_planes's rows, where given: a whole run that finds its own set
         crow = [r for r in res.get("cma_cp", {}).get("rows", []) if np.isfinite(r["best_f"])]
         if crow:
@@ -231,8 +241,9 @@ def main(argv=None):
     ap.add_argument("--sigma", type=float, default=1.0)
     ap.add_argument("--out", default=None)
     ap.add_argument("--adam", action="store_true", help="also the old Adam tuner at the scenario tuner's budget")
+    ap.add_argument("--cp", default=None, help="an experiments.cma_cutting_planes result.json to draw beside")
     a = ap.parse_args(argv)
-    return run(a.tune_dir, a.budget, a.popsize, a.seed, a.sigma, a.out, case=a.case, adam=a.adam)
+    return run(a.tune_dir, a.budget, a.popsize, a.seed, a.sigma, a.out, case=a.case, adam=a.adam, cp=a.cp)
 
 
 if __name__ == "__main__":
