@@ -247,8 +247,15 @@ def test_scenario_vs_cma_short_compares_on_the_tuners_own_problem(tmp_path):
     assert cli_main(["tune", str(case), "--out", str(tmp_path / "t"), "--quiet"]) == 0
     hist = json.loads((tmp_path / "t" / "history.json").read_text())
     assert hist["train_T"] == pytest.approx(0.1)
+    # a cutting-plane run's result, drawn beside (its rows as experiments.cma_cutting_planes writes them)
+    cp_rows = [{"generation": 1, "sim_equivalents": 5.0, "wall_s": 0.5, "best_f": float("inf"), "set_size": 2},
+               {"generation": 2, "sim_equivalents": 10.0, "wall_s": 1.0, "best_f": -3.5, "set_size": 3}]
+    (tmp_path / "cp.json").write_text(json.dumps({"rows": cp_rows, "f": -3.5, "set_size": 3,
+                                                  "work": {"sim_equivalents": 10.0}}))
     res = scenario_vs_cma.main([str(tmp_path / "t"), "--case", str(case), "--budget", "2", "--popsize", "4",
-                                "--adam", "--out", str(tmp_path / "cma")])
+                                "--adam", "--cp", str(tmp_path / "cp.json"), "--out", str(tmp_path / "cma")])
+    assert res["cma_cp"]["f"] == -3.5 and res["cma_cp"]["rows"][1]["best_f"] == -3.5
+    assert json.loads((tmp_path / "cma" / "cma.json").read_text())["cma_cp"]["sim_equivalents"] == 10.0
     rows = res["cma"]["rows"]
     assert rows[-1]["sims"] >= 2 * res["tuner"]["sims"] > 0
     assert all(a["best_f"] >= b["best_f"] for a, b in zip(rows, rows[1:]))  # best so far never worsens
