@@ -1,6 +1,6 @@
 """The scenario tuner against CMA-ES on the same constrained problem, by simulation-equivalents.
 
-    python -m experiments.scenario_vs_cma TUNE_DIR [--case CASE.toml] [--budget 10] [--popsize 16] [--seed 0] [--adam] [--out DIR]
+    python -m experiments.scenario_vs_cma TUNE_DIR [--case CASE.toml] [--budget 10] [--popsize 16] [--seed 0] [--adam] [--cp RESULT.json] [--out DIR]
 
 TUNE_DIR is a finished ``phajax tune`` run of CASE (default: the README's main job,
 ``phajax/cases/paper_sim_uncertain.toml``); its ``history.json`` names the start, the result and the
@@ -109,7 +109,7 @@ def run(tune_dir, budget: float = 10.0, popsize: int = 16, seed: int = 0, sigma:
     res["cma_at_tuner_budget"] = cma_at(tuner_sims)
     res["gap_to_cma_final"] = tuner_f - best_f  # F is a mean log ISE: a gap of 0.01 is 1 % in ISE
     res["cma_sims_to_match_tuner"] = next((r["sims"] for r in rows if r["best_f"] <= tuner_f), None)
-    if adam:  # the old tuner at the scenario tuner's own budget
+    if res_adam is not None:  # the old tuner at the scenario tuner's own budget
         res["adam"] = res_adam
     if cp:  # a finished experiments.cma_cutting_planes run, drawn beside (its own set and count)
         c = json.loads(Path(cp).read_text())
@@ -137,6 +137,7 @@ def adam_leg(prob, theta0, budget: float, case: str | None = None, steps: int = 
     Jacobians); ``steps`` and ``patience`` are set so that the budget, not the schedule, ends it."""
     import tempfile
 
+    import jax
     import jax.numpy as jnp
 
     from tuning import config as tcfg
@@ -154,11 +155,11 @@ def adam_leg(prob, theta0, budget: float, case: str | None = None, steps: int = 
     best = {}
     for kind in ("cost", "vg"):  # compiled, then timed: best of 3
         fn = train.cost if kind == "cost" else train.value_and_grad
-        jax_block(fn(th))
+        jax.block_until_ready(fn(th))
         ts = []
         for _ in range(3):
             t = time.perf_counter()
-            jax_block(fn(th))
+            jax.block_until_ready(fn(th))
             ts.append(time.perf_counter() - t)
         best[kind] = min(ts)
     ratio = best["vg"] / best["cost"]
@@ -188,12 +189,6 @@ def adam_leg(prob, theta0, budget: float, case: str | None = None, steps: int = 
         f"best feasible F {best_f:.4g}, stopped: {stopped}")
     return {"rows": rows, "best_f": best_f, "vg_ratio": ratio, "stopped": stopped, "samples": st.samples,
             "T": float(lc.config.T)}
-
-
-def jax_block(x):
-    import jax
-
-    return jax.block_until_ready(x)
 
 
 def plot(res, out: Path):
