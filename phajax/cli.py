@@ -504,7 +504,8 @@ def _tune_scenario(args, loaded, raw, plan, out: Path) -> int:
     meta = {"case": hashlib.sha256(json.dumps(loaded.raw, sort_keys=True, default=repr).encode()).hexdigest(),
             "settings": repr(s), "theta0": theta0.tolist()}
     target = loaded.rig if loaded.rig is not None else loaded.config  # the virtual rig, or the simulation
-    bar = _bar(args, s.rounds + 2, f"tune {loaded.controller}", "rounds")
+    bar = (_bar(args, 100, f"tune {loaded.controller}", "% of budget") if s.strategy == "population"
+           else _bar(args, s.rounds + 2, f"tune {loaded.controller}", "rounds"))
     res = scenario.tune(loaded.case, plan.param, target, spec, theta0, settings=s,
                         checkpoint=out / "checkpoint.json", resume=args.resume, meta=meta,
                         progress=lambda k, n, txt: bar.update(k, txt), log=None)
@@ -521,6 +522,7 @@ def _tune_scenario(args, loaded, raw, plan, out: Path) -> int:
                                        "step_checks": res.step_checks, "eval_dt": res.eval_dt,
                                        "train_dt": res.train_dt, "train_T": res.train_T, "late": st.late,
                                        "refinements": st.refinements,
+                                       "strategy": s.strategy, "generations": st.gens,
                                        "set_size": res.set_size, "theta0": res.theta0.tolist(),
                                        "theta": res.theta.tolist(), "found": st.found, "added": st.added,
                                        "provenance": numerics()})
@@ -529,6 +531,7 @@ def _tune_scenario(args, loaded, raw, plan, out: Path) -> int:
                                        "scenario_bound": res.scenario_bound})
     _tune_plots(loaded, None, g0, g1, out, rounds=st.rounds)
     (out / "checkpoint.json").unlink(missing_ok=True)
+    (out / "checkpoint.json.cma.pkl").unlink(missing_ok=True)  # strategy = "population": its distribution
     _print_heldout(res, s, loaded, lambda *lines: _say(args, *lines))
     _say(args, "tuned gains:", ", ".join(f"{k}={float(v):.4g}" for k, v in zip(g1._fields, g1)), f"-> {out}")
     return 0
@@ -565,10 +568,14 @@ def _print_heldout(res, s, loaded, say=print):
     if not res.state.done and last.get("pool_violating"):
         by = last.get("pool_hmax_by") or {}
         worst = max(by, key=by.get) if by else "?"
-        say(f"note: the run stopped at its round limit ({s.rounds}) with {last['pool_violating']} of the pool's "
+        limit = (f"its budget ({s.budget:g} simulation-equivalents)" if s.strategy == "population"
+                 else f"its round limit ({s.rounds})")
+        more = "a larger budget (--set tuning.budget=...)" if s.strategy == "population" else \
+            "more rounds (--set tuning.rounds=...)"
+        say(f"note: the run stopped at {limit} with {last['pool_violating']} of the pool's "
             f"{s.pool} plants outside the tuner's own constraints (largest h {last['pool_hmax']:.3g}, on {worst}; "
             "h > 0 is past (1 - margin) x the bound); the verdict below rests on the held-out plants' kb and barrier, "
-            "and more rounds (--set tuning.rounds=...) would go on cutting")
+            f"and {more} would go on cutting")
     if res.eval_dt != dt0:
         where = "where they have converged" if chk["passed"] else "the finest step checked, and they have NOT converged there"
         why = ("the step the last rounds were solved at" if res.eval_dt == res.train_dt
@@ -579,7 +586,7 @@ def _print_heldout(res, s, loaded, say=print):
             f"the case's {case_T:g} s but not within the rounds' {lt['T']:g} s; they joined the scenario set and the "
             f"rounds ran {lt['T_new']:g} s from then on")
     if res.train_T and res.train_T != case_T:
-        say(f"note: the rounds ran {res.train_T:g} s (tuning.horizon, a quarter of the cost: docs/scenario_tuning.md); "
+        say(f"note: the {'search' if s.strategy == 'population' else 'rounds'} ran {res.train_T:g} s (tuning.horizon, a quarter of the cost: docs/scenario_tuning.md); "
             f"the step check and the held-out check ran the case's {case_T:g} s")
     h = res.heldout
     if not h:

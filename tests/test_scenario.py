@@ -374,6 +374,8 @@ def test_the_joint_rank_test_fails_a_step_far_above_every_nudge_and_is_the_plain
     ({"popsize": 0}, "tuning.popsize"), ({"solver": "bfgs"}, "tuning.solver"), ({"sigma": 0.0}, "tuning.sigma"), ({"generations": -1}, "tuning.generations"),
     ({"resolution": -1e-6}, "tuning.resolution"), ({"resolution": float("inf")}, "tuning.resolution"),
     ({"horizon": -1.0}, "tuning.horizon"), ({"horizon": float("nan")}, "tuning.horizon"),
+    ({"strategy": "swarm"}, "tuning.strategy"), ({"budget": 0.0}, "tuning.budget"), ({"every": 0}, "tuning.every"),
+    ({"search_seed": 0}, "tuning.search_seed"), ({"archive": 2.5}, "tuning.archive"),
 ])
 def test_a_bad_setting_is_refused_naming_the_key(kw, key):
     with pytest.raises(CaseError, match=key.replace(".", r"\.")):

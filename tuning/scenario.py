@@ -84,6 +84,7 @@ from .parameterisation import Parameterisation
 MEASURES = ("mean", "logmean", "cvar")
 CONSTRAINTS = ("soft", "exact")
 SOLVERS = ("slsqp", "cma", "gn")
+STRATEGIES = ("rounds", "population")
 JACOBIANS = ("exact", "fd")
 GN_ON_RIG = ('tuning.solver = "gn": its model is the per-sample error of the simulation; use "slsqp" or "cma" '
              "on a [rig] case")
@@ -160,7 +161,20 @@ class Settings:
     bursts: float | None = None  # μ [1/s]: the loop's burst statistic ≤ μ on every scenario (SimConfig.bursts:
     # the smooth max over the window of a 0.2 s running FTLE; None, the default: off; docs/scenario_tuning.md, "Roughness is bursts, and a constraint on them")
 
+    strategy: str = "rounds"  # "rounds": the SQP rounds above; "population": one CMA-ES run over the whole budget
+    # with cutting planes every `every` generations (tuning.population; docs/tuning.md)
+    budget: float = 11000.0  # strategy = "population": simulation-equivalents of the search (the checks after it extra)
+    every: int = 10  # strategy = "population": generations between pool checks of a new incumbent
+    patience: int = 30  # strategy = "population": generations without a 0.01 gain in F before it stops
+    archive: int = 16  # strategy = "population": best feasible members kept, re-judged on every plant that joins S
+    search_seed: int = 1  # strategy = "population": CMA-ES's seed (>= 1; pycma reads 0 as "from the clock")
+
     def __post_init__(self):
+        if self.strategy not in STRATEGIES:
+            raise CaseError(f"tuning.strategy = {self.strategy!r}: must be one of {', '.join(STRATEGIES)}")
+        _finite("budget", self.budget, 0.0, low_open=True)
+        for k in ("every", "patience", "archive", "search_seed"):
+            _positive_int(k, getattr(self, k))
         if self.measure not in MEASURES:
             raise CaseError(f"tuning.measure = {self.measure!r}: must be one of {', '.join(MEASURES)}")
         if self.solver not in SOLVERS:
@@ -642,6 +656,14 @@ class State:
     refinements: list = field(default_factory=list)  # the round checks that refined it
     T: float = 0.0  # the rounds' horizon (0: tuning.horizon's); doubled by each late check that finds plants
     late: list = field(default_factory=list)  # the late checks that lengthened it
+    # strategy = "population" (tuning.population): the CMA-ES run's own state (its distribution is pickled beside)
+    gen: int = 0  # generations done
+    archive: list = field(default_factory=list)  # [θ, F] of the best members feasible on S, best first
+    checked: list | None = None  # the incumbent the pool last saw
+    clean: bool = False  # ... and whether the pool was clean there
+    last_gain: int = 0  # the last generation that lowered the incumbent's F by more than 0.01
+    least: list | None = None  # [θ, V] of the least violating member seen (returned if none is ever feasible)
+    gens: list = field(default_factory=list)  # one row per generation
 
     def save(self, path: Path, meta: dict):
         d = dataclasses.asdict(self)
@@ -1338,30 +1360,35 @@ def gains_dict(param, theta, ev) -> dict:
     return {k: float(v) for k, v in zip(param.names, g)}
 
 
-def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *,
-         settings: Settings = Settings(), checkpoint: Path | None = None, resume: bool = False,
-         meta: dict | None = None, progress=None, log=print) -> Result:
-    """Scenario tuning from θ0: rounds of (restore finite → phase I → phase II → round check → cut) on
-    a growing scenario set, then the quarter-step check and the held-out check. A round whose result
-    fails :func:`round_check` is solved again at a quarter of the training step, which stays the
-    run's from then on (at most ``refine`` times); the stiffness stays at the case's step.
+@dataclass
+class Run:
+    """What every strategy sets up once from θ0 and the case: the state (new or resumed), the box, the
+    training sample S0 and the pool, the rounds' horizon and step and their evaluator."""
 
-    ``checkpoint``: a JSON file written after every round; with ``resume`` the run continues from it
-    and ends with the same numbers as an uninterrupted run. ``progress(done, total, text)`` is called
-    after each round and check; ``log(text)`` gets one line per round (``None``: silent).
-    ``config``: the simulation's :class:`~phajax.simulate.SimConfig`, or a
-    :class:`~phajax.rig.case.RigSetup` to tune on the virtual rig."""
+    state: State
+    theta0: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    n_set: int
+    rig: RigSetup | None
+    base: dict
+    pool: dict | None
+    train: object  # the rounds' configuration (tuning.horizon, or the case's)
+    run_cfg: object  # ... at the training step
+    ev: Evaluator
+    t_start: float
+
+
+def open_run(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, settings: Settings,
+             checkpoint: Path | None, resume: bool, meta: dict, say) -> Run:
     t_start = time.time()
-    say = log or (lambda *_: None)
-    meta = meta or {}
     theta0 = np.asarray(theta0, dtype=float)
     if resume and checkpoint is not None and Path(checkpoint).exists():
         st = State.load(checkpoint, meta)
-        say(f"[tune] resumed after round {st.round}")
+        say(f"[tune] resumed after {'generation ' + str(st.gen) if st.gen else 'round ' + str(st.round)}")
     else:
         st = State(theta0=theta0.tolist(), theta=theta0.tolist(), anchors=[theta0.tolist()])
         st.counter.weight = horizon_of(training_config(config, settings)) / horizon_of(config)
-    lower, upper = theta0 - settings.box, theta0 + settings.box
     n_set = settings.samples if spec is not None and spec.dists else 1
     rig = config if isinstance(config, RigSetup) else None
     base = plant_values(spec, SET_OFFSET, np.arange(n_set), rig)
@@ -1370,6 +1397,35 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
     train = training_config(config, settings, st.T or None)  # the rounds' horizon: tuning.horizon, or the case's
     run_cfg = train if st.dt == step_of(config) else at_step(train, st.dt)  # the training step
     ev = evaluator(case, param, run_cfg, settings, stiffness_dt=step_of(config))  # the gains keep the case's step
+    return Run(st, theta0, theta0 - settings.box, theta0 + settings.box, n_set, rig, base, pool, train, run_cfg,
+               ev, t_start)
+
+
+def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *,
+         settings: Settings = Settings(), checkpoint: Path | None = None, resume: bool = False,
+         meta: dict | None = None, progress=None, log=print) -> Result:
+    """Scenario tuning from θ0: rounds of (restore finite → phase I → phase II → round check → cut) on
+    a growing scenario set, then the quarter-step check and the held-out check. A round whose result
+    fails :func:`round_check` is solved again at a quarter of the training step, which stays the
+    run's from then on (at most ``refine`` times); the stiffness stays at the case's step.
+    ``strategy = "population"`` runs :func:`tuning.population.tune` instead (one CMA-ES run with
+    cutting planes); the checks after it are the same (:func:`close_run`).
+
+    ``checkpoint``: a JSON file written after every round; with ``resume`` the run continues from it
+    and ends with the same numbers as an uninterrupted run. ``progress(done, total, text)`` is called
+    after each round and check; ``log(text)`` gets one line per round (``None``: silent).
+    ``config``: the simulation's :class:`~phajax.simulate.SimConfig`, or a
+    :class:`~phajax.rig.case.RigSetup` to tune on the virtual rig."""
+    if settings.strategy == "population":
+        from .population import tune as tune_population  # noqa: PLC0415 (population builds on this module)
+
+        return tune_population(case, param, config, spec, theta0, settings=settings, checkpoint=checkpoint,
+                               resume=resume, meta=meta, progress=progress, log=log)
+    say = log or (lambda *_: None)
+    meta = meta or {}
+    r = open_run(case, param, config, spec, theta0, settings, checkpoint, resume, meta, say)
+    st, theta0, lower, upper, n_set, base, pool = r.state, r.theta0, r.lower, r.upper, r.n_set, r.base, r.pool
+    train, run_cfg, ev, t_start = r.train, r.run_cfg, r.ev, r.t_start
     counter = st.counter
     total = settings.rounds + 2
     if not math.isfinite(counter.jac_ratio) and settings.jacobian == "fd":
@@ -1467,8 +1523,19 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
             st.save(checkpoint, meta)
         if progress:
             progress(st.round, total, f"F {row['set_f']:.4g} max h {row['set_hmax']:.3g}")
+    r.train, r.run_cfg, r.ev = train, run_cfg, ev
+    return close_run(case, param, config, spec, settings, r, last_pool, progress, settings.rounds + 1, total, say)
+
+
+def close_run(case, param: Parameterisation, config, spec, settings: Settings, r: Run, last_pool, progress, done: int,
+              total: int, say) -> Result:
+    """The checks every strategy ends with, at θ = the state's: the quarter-step check on S and the pool's
+    most active plants, refined down to the step where it passes (at most ``refine`` quarter steps, less
+    those the search took), and the held-out check (start against tuned) at that step, on the case's
+    own horizon. ``last_pool``: (θ, the pool's values there) if the search has them."""
+    st, pool, ev, counter = r.state, r.pool, r.ev, r.state.counter
     theta = np.asarray(st.theta)
-    plants = _scenarios(base, pool, st)
+    plants = _scenarios(r.base, pool, st)
     chk_plants = plants
     if pool is not None and settings.check_plants:
         if last_pool is not None and np.array_equal(last_pool[0], theta):
@@ -1491,17 +1558,17 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
             break
         cfg = at_step(cfg, step_of(cfg) / 4)
     if progress:
-        progress(settings.rounds + 1, total, "step check")
+        progress(done, total, "step check")
     held = {}
     eval_cfg = at_step(config, checks[-1]["dt"])
-    if settings.heldout and n_set > 1:
-        hp = plant_values(spec, HELDOUT_OFFSET, np.arange(settings.heldout), rig)
-        held = heldout(case, param, eval_cfg, settings, {"start": theta0, "tuned": theta}, hp,
+    if settings.heldout and r.n_set > 1:
+        hp = plant_values(spec, HELDOUT_OFFSET, np.arange(settings.heldout), r.rig)
+        held = heldout(case, param, eval_cfg, settings, {"start": r.theta0, "tuned": theta}, hp,
                        stiffness_dt=step_of(config))
         counter.value_plants += round(2 * settings.heldout * step_of(config) / step_of(eval_cfg))
     if progress:
         progress(total, total, "held-out check")
-    return Result(theta, theta0, gains_dict(param, theta, ev), st, checks, held, step_of(eval_cfg), _n(plants),
-                  time.time() - t_start, bound_for(st, n_set, settings.pool if pool is not None else 0, settings,
-                            horizon_of(train)),
-                  train_dt=st.dt, train_T=horizon_of(train))
+    return Result(theta, r.theta0, gains_dict(param, theta, ev), st, checks, held, step_of(eval_cfg), _n(plants),
+                  time.time() - r.t_start, bound_for(st, r.n_set, settings.pool if pool is not None else 0, settings,
+                                                     horizon_of(r.train)),
+                  train_dt=st.dt, train_T=horizon_of(r.train))

@@ -1,0 +1,251 @@
+"""Scenario tuning by one CMA-ES run with cutting planes (``[tuning] strategy = "population"``).
+
+The problem is the rounds' (:mod:`tuning.scenario`): minimise F over the training plants S0 subject to
+every constraint h ≤ 0 on the scenario set S ⊇ S0, in the run's box around the start. Only the
+solver changes: one CMA-ES run (the ``cma`` package) over the whole budget, whose distribution is kept
+while S grows, in place of rounds of phase I and SLSQP that start afresh on each new S.
+
+Why (docs/scenario_tuning.md, "Against CMA-ES on the tuner's own problem" and "CMA-ES with cutting
+planes"): on the tuner's final scenario set CMA-ES reached the rounds' F with fewer simulations, a
+CMA-ES restarted every round lost what it had learned, and one run with cuts between generations
+(``experiments/cma_cutting_planes.py``) gave a far tighter held-out tail than the rounds at about the
+same simulation count. That experiment also showed its weak point: on seed 2029 its incumbent was
+dropped by a cut late in the run and it returned nothing. Here an **archive** fixes that.
+
+Per generation: ``popsize`` members in one vmapped call on S (cost only; the cliff costs a
+population nothing), told to CMA-ES as ranks (feasible members by F ahead of every infeasible one by
+its violation V, :func:`tuning.scenario.violation`); the feasible ones enter the archive, the
+``archive`` best kept. The incumbent is the archive's best. Every ``every`` generations, if the pool
+has not seen the incumbent, the cut (:func:`tuning.scenario.cut`): the ``add`` most violating pool
+plants join S and every archive member is run on them (on them only: F is over S0, which does not
+change) and leaves the archive if it breaches there. When the pool is clean at the incumbent and F
+has not improved by 0.01 for ``patience`` generations, the round check (the incumbent on S at a
+quarter step; if it fails, the search goes on at that step, at most ``refine`` times) and, where the
+search's horizon is shorter than the case's, the late check (the pool at the case's horizon; plants
+failing there join S and the horizon doubles); after either, the archive is judged again on the
+whole S and the search goes on. It stops when both pass, or when ``budget`` simulation-equivalents
+are spent; then the pool sees the incumbent and, while it is not clean, the next archive member (at
+most :data:`FINAL_TRIES` passes). The checks after it are the rounds' (:func:`tuning.scenario.close_run`).
+
+``--resume``: the state is written after every generation (JSON, as the rounds'), CMA-ES's
+distribution and its random stream beside it (``<checkpoint>.cma.pkl``); a resumed run ends with the
+same numbers as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import math
+import pickle
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import scenario as sc
+from .parameterisation import Parameterisation
+
+FINAL_TRIES = 4  # pool passes at the end, down the archive, for a returned point the pool is clean at
+GAIN = 0.01  # an improvement of F by more than this restarts the patience
+
+
+def cma_file(checkpoint: Path) -> Path:
+    """Where CMA-ES's distribution and random stream are kept beside the JSON checkpoint."""
+    return Path(str(checkpoint) + ".cma.pkl")
+
+
+def _save(st: sc.State, es, rng, checkpoint: Path | None, meta: dict):
+    if checkpoint is None:
+        return
+    tmp = Path(str(cma_file(checkpoint)) + ".tmp")
+    tmp.write_bytes(pickle.dumps({"es": es, "rng": rng}))
+    tmp.replace(cma_file(checkpoint))
+    st.save(checkpoint, meta)  # last: a JSON state always has its distribution beside it
+
+
+def _screen(ev: sc.Evaluator, thetas: np.ndarray, plants: dict, settings: sc.Settings, counter: sc.Counter):
+    """V of each θ on ``plants`` (cost only), the θ padded to ``archive`` rows so the pass compiles once."""
+    k = len(thetas)
+    rows = np.r_[np.arange(k), np.zeros(max(settings.archive - k, 0), int)]
+    v = ev.values_many(thetas[rows], plants)
+    counter.value_plants += sc._n(plants) * len(rows) * counter.weight
+    counter.value_calls += 1
+    return sc.violation(v["h"].reshape(len(rows), -1), settings.slack)[:k], v
+
+
+def _keep(archive: list, thetas, fs, size: int) -> list:
+    """The archive with the new feasible members (θ, F), best F first, ``size`` at most (stable order)."""
+    merged = archive + [[np.asarray(t, float).tolist(), float(f)] for t, f in zip(thetas, fs)]
+    return sorted(merged, key=lambda e: e[1])[:size]
+
+
+def rejudge(ev: sc.Evaluator, archive: list, plants: dict, settings: sc.Settings, counter: sc.Counter,
+            n_obj: int) -> list:
+    """Every archive member on the whole S (after the step or the horizon changed): their new F, and
+    only those still feasible."""
+    if not archive:
+        return []
+    th = np.array([e[0] for e in archive])
+    v, vals = _screen(ev, th, plants, settings, counter)
+    f = [sc.measure_value(row[:n_obj], settings) for row in vals["logise"][: len(th)]]
+    return _keep([], th[v == 0], np.asarray(f)[v == 0], settings.archive)
+
+
+def tune(case, param: Parameterisation, config, spec, theta0, *, settings: sc.Settings = sc.Settings(),
+         checkpoint: Path | None = None, resume: bool = False, meta: dict | None = None, progress=None,
+         log=print) -> sc.Result:
+    """One CMA-ES run with cutting planes from θ0 (the module's docstring), then the rounds' checks."""
+    import cma  # noqa: PLC0415
+
+    say = log or (lambda *_: None)
+    meta = meta or {}
+    s = settings
+    r = sc.open_run(case, param, config, spec, theta0, s, checkpoint, resume, meta, say)
+    st, pool, counter = r.state, r.pool, r.state.counter
+    if st.gen and checkpoint is not None:
+        saved = pickle.loads(cma_file(checkpoint).read_bytes())
+        es, rng = saved["es"], saved["rng"]
+    else:
+        np.random.seed(s.search_seed)  # pycma draws from numpy's global stream: it is kept apart below
+        es = cma.CMAEvolutionStrategy(r.theta0, s.sigma, {
+            "bounds": [list(r.lower), list(r.upper)], "popsize": s.popsize, "seed": s.search_seed, "verbose": -9,
+            "tolfun": 0, "tolx": 0, "tolstagnation": 10**9})
+        rng = np.random.get_state()
+    in_set = np.zeros(s.pool, bool)
+    in_set[st.added] = True
+    last_pool = None
+
+    def plants():
+        return sc._scenarios(r.base, pool, st)
+
+    def problem():
+        return sc.SetProblem(r.ev, plants(), s, counter, n_obj=r.n_set)
+
+    def pool_check(theta) -> bool:
+        """The cut at θ: its picks join S, the archive is screened on them. True if the pool is clean."""
+        nonlocal last_pool
+        pm, hmax, pick = sc.cut(r.ev, theta, pool, in_set, s, counter)
+        last_pool = (np.asarray(theta, float).copy(), pm)
+        clean = bool(hmax.max() <= 0)
+        dropped = 0
+        if pick:
+            in_set[pick] = True
+            st.added = st.added + pick
+            if st.archive:
+                th = np.array([e[0] for e in st.archive])
+                v, _ = _screen(r.ev, th, sc._take(pool, np.asarray(pick)), s, counter)
+                dropped = int(np.sum(v > 0))
+                if dropped == len(v):  # every member breaches a new plant: the least violating is what there is
+                    st.least = [st.archive[int(np.argmin(v))][0], float(v.min())]
+                st.archive = [e for e, ok in zip(st.archive, v == 0) if ok]
+        st.checked, st.clean = np.asarray(theta, float).tolist(), clean
+        prob = problem()
+        row = {"round": len(st.rounds), "generation": st.gen, "set_size": prob.n,
+               "set_f": st.archive[0][1] if st.archive else float("nan"),
+               "set_hmax": prob.hmax(np.asarray(theta, float)),
+               "pool_violating": int(np.sum(hmax > 0)), "pool_breached": int(pm["breached"].sum()),
+               "pool_left_kb": int(pm["violated"].sum()), "pool_hmax": float(hmax.max()),
+               "pool_hmax_by": dict(zip(r.ev.constraint_names, pm["h"].max(axis=0).tolist())),
+               "pool_median_ise_mm2s": float(np.median(pm["ise"][pm["finite"]])) * 1e6 if pm["finite"].any()
+               else float("nan"), "added": pick, "archive_dropped": dropped, "archive": len(st.archive),
+               "dt": st.dt, "T": sc.horizon_of(r.train), "gains": sc.gains_dict(param, np.asarray(theta), r.ev),
+               "sim_equivalents": counter.sim_equivalents(), "wall_s": time.time() - r.t_start}
+        st.rounds.append(row)
+        say(f"[tune] generation {st.gen}: pool check at F {row['set_f']:.4g}: {row['pool_violating']} violating, "
+            f"{len(pick)} joined S (|S| = {prob.n}), {dropped} left the archive, {row['sim_equivalents']:.0f} sim-eq")
+        return clean
+
+    def retrain(new_train, dt):
+        """The search at another horizon or step: a new evaluator, the archive judged again on S."""
+        r.train = new_train
+        r.run_cfg = new_train if dt == sc.step_of(config) else sc.at_step(new_train, dt)
+        r.ev = sc.evaluator(case, param, r.run_cfg, s, stiffness_dt=sc.step_of(config))
+        st.archive = rejudge(r.ev, st.archive, plants(), s, counter, r.n_set)
+        st.checked, st.clean, st.last_gain = None, False, st.gen
+
+    if st.gen == 0 and not st.gens:  # the start itself: if it is feasible, it is the first incumbent
+        v, f, _ = problem().many(r.theta0[None])
+        if v[0] == 0:
+            st.archive = _keep([], r.theta0[None], f, s.archive)
+        else:
+            st.least = [r.theta0.tolist(), float(v[0])]
+    stop = "converged" if st.gens and st.gens[-1].get("stop") else "budget"
+    while stop == "budget" and counter.sim_equivalents() < s.budget:
+        prob = problem()
+        np.random.set_state(rng)
+        pop = np.asarray(es.ask())
+        v, f, _ = prob.many(pop)
+        es.tell(list(pop), np.where(v > 0, 1e3 + v, f).tolist())
+        rng = np.random.get_state()
+        st.gen += 1
+        ok = v == 0
+        best_before = st.archive[0][1] if st.archive else math.inf
+        if ok.any():
+            st.archive = _keep(st.archive, pop[ok], f[ok], s.archive)
+            if st.archive[0][1] < best_before - GAIN:
+                st.last_gain = st.gen
+        elif st.least is None or v.min() < st.least[1]:
+            st.least = [pop[int(np.argmin(v))].tolist(), float(v.min())]
+        inc = st.archive[0][0] if st.archive else None
+        if pool is not None and inc is not None and st.gen % s.every == 0 and st.checked != inc:
+            pool_check(inc)
+            inc = st.archive[0][0] if st.archive else None
+        st.gens.append({"generation": st.gen, "sim_equivalents": counter.sim_equivalents(),
+                        "wall_s": time.time() - r.t_start, "best_f": st.archive[0][1] if st.archive else None,
+                        "feasible": int(ok.sum()), "set_size": prob.n, "sigma": float(es.sigma)})
+        if progress:
+            progress(min(99, int(100 * counter.sim_equivalents() / s.budget)), 100,
+                     f"F {st.archive[0][1]:.4g}" if st.archive else "no feasible member yet")
+        converged = (inc is not None and (pool is None or (st.checked == inc and st.clean))
+                     and st.gen - st.last_gain >= s.patience)
+        if converged:
+            th = np.asarray(inc)
+            if len(st.refinements) < s.refine:  # the step follows the candidate (tuning.scenario.round_check)
+                rc = sc.round_check(case, param, r.run_cfg, s, th, plants())
+                counter.value_plants += 4 * sc._n(plants()) * counter.weight
+                if not rc["passed"]:
+                    st.refinements.append({"round": len(st.rounds), "generation": st.gen, **rc})
+                    st.dt = rc["dt_fine"]
+                    counter.weight *= 4
+                    say(f"[tune] generation {st.gen}: at dt = {st.dt:g} s the incumbent leaves its constraints; "
+                        "the search goes on at that step")
+                    retrain(r.train, st.dt)
+                    converged = False
+            if converged and pool is not None and sc.horizon_of(r.train) < sc.horizon_of(config):
+                ev_case = sc.evaluator(case, param, sc.at_step(config, st.dt), s, stiffness_dt=sc.step_of(config))
+                n_late, late_pick, late_h = sc.late_check(ev_case, th, pool, in_set, s, counter)
+                if n_late:  # they join S, and the search runs twice as long from now on
+                    t_old = sc.horizon_of(r.train)
+                    t_new = min(2 * t_old, sc.horizon_of(config))
+                    st.late.append({"round": len(st.rounds), "generation": st.gen, "T": t_old, "T_new": t_new,
+                                    "plants": n_late, "hmax": late_h, "added": late_pick})
+                    in_set[late_pick] = True
+                    st.added = st.added + late_pick
+                    st.T = t_new
+                    counter.weight *= t_new / t_old
+                    say(f"[tune] generation {st.gen}: {n_late} pool plants leave kb or the barrier within the case's "
+                        f"{sc.horizon_of(config):g} s but not within {t_old:g} s; the search runs {t_new:g} s from now on")
+                    retrain(sc.training_config(config, s, t_new), st.dt)
+                    converged = False
+        if converged:
+            stop = st.gens[-1]["stop"] = "converged"
+            _save(st, es, rng, checkpoint, meta)
+            break
+        _save(st, es, rng, checkpoint, meta)
+    # the returned point: one the pool is clean at, down the archive
+    tries = 0
+    while pool is not None and st.archive and not (st.checked == st.archive[0][0] and st.clean) and tries < FINAL_TRIES:
+        pool_check(st.archive[0][0])
+        tries += 1
+    if st.archive:
+        st.theta = st.archive[0][0]
+        st.done = pool is None or (st.checked == st.theta and st.clean)
+    else:  # never feasible on S: the least violating member, and the checks say what it is worth
+        st.theta = (st.least or [r.theta0.tolist()])[0]
+        st.done = False
+        say("[tune] no member was feasible on the scenario set within the budget; returning the least violating")
+    st.log.append({"strategy": "population", "stop": stop, "generations": st.gen, "final_pool_checks": tries,
+                   "archive": len(st.archive), "f": st.archive[0][1] if st.archive else None,
+                   "sigma": float(es.sigma), "wall_s": time.time() - r.t_start})
+    say(f"[tune] {stop} after {st.gen} generations, {counter.sim_equivalents():.0f} sim-eq, |S| = "
+        f"{sc._n(plants())}, F {st.log[-1]['f']}")
+    return sc.close_run(case, param, config, spec, s, r, last_pool, progress, 99, 100, say)
