@@ -234,6 +234,9 @@ def tune(case, param: Parameterisation, config, spec, theta0, *, settings: sc.Se
     # the returned point: one the pool is clean at, down the archive
     tries = 0
     while pool is not None and st.archive and not (st.checked == st.archive[0][0] and st.clean) and tries < FINAL_TRIES:
+        if st.checked == st.archive[0][0] and not st.rounds[-1]["added"]:
+            break  # the pool's violators at this point are in S already (a plant the batch's chaos moves
+            # across its margin): another pass would see the same
         pool_check(st.archive[0][0])
         tries += 1
     if st.archive:
