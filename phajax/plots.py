@@ -104,11 +104,14 @@ def errors_against_kb(curves, kb_mm: float, title: str, path: Path, ylabel: str 
 
 def tuning_rounds(rounds: list, path: Path) -> Path:
     """The scenario tuner per round: the measure F on the training plants and the pool plants that
-    violate a constraint (the cutting planes' progress)."""
+    violate a constraint (the cutting planes' progress). Rows with a ``generation`` (``strategy =
+    "population"``: one row per pool check) are drawn against the CMA-ES generation."""
     fig, ax = ps.figure(figsize=(6.5, 3.8))
-    r = [e["round"] for e in rounds]
+    by_gen = all("generation" in e for e in rounds)
+    r = [e["generation"] if by_gen else e["round"] for e in rounds]
     ax.plot(r, [e["set_f"] for e in rounds], "o-", ms=4, color="C0", label="F: mean of ln ISE on the training plants")
-    ps.label(ax, x="round [count]", y="F [ln(mm²·s)]", title="Scenario tuning")
+    ps.label(ax, x="CMA-ES generation at the pool check [count]" if by_gen else "round [count]", y="F [ln(mm²·s)]",
+             title="Scenario tuning" + (" (one CMA-ES run with cutting planes)" if by_gen else ""))
     if any("pool_violating" in e for e in rounds):
         ax2 = ax.twinx()
         ax2.plot(r, [e.get("pool_violating", 0) for e in rounds], "s--", ms=4, color="C3", label="pool plants violating")
