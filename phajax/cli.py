@@ -561,6 +561,15 @@ def _print_heldout(res, s, loaded, say=print):
     target = loaded.rig if loaded.rig is not None else loaded.config  # the virtual rig, or the simulation
     dt0, case_T = step_of(target), horizon_of(target)
     for r in res.state.refinements:
+        if r.get("kind") == "step_check":  # strategy = "population": the search went on a quarter step finer
+            say(f"note: at generation {r['generation']} the incumbent failed the quarter-step check at dt = {r['dt']:g} s "
+                f"(largest change {r['worst']:.3g}), so the search went on at dt = {r['dt_fine']:g} s with a fresh budget")
+            continue
+        if r.get("kind") == "round_check":
+            say(f"note: at generation {r['generation']} the incumbent left its constraints at dt = {r['dt_fine']:g} s "
+                f"(largest h {max(r['hmax_by'].values()):.3g} against {r['limit']:.3g}), so the search went on at that "
+                "step with a fresh budget")
+            continue
         say(f"note: round {r['round']}'s result left its constraints at dt = {r['dt_fine']:g} s (largest h "
             f"{max(r['hmax_by'].values()):.3g} against {r['limit']:.3g}: the integrator's doing at dt = {r['dt']:g} s), "
             f"so the run was solved from that round on at dt = {r['dt_fine']:g} s")

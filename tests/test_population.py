@@ -92,3 +92,23 @@ def test_a_dropped_incumbent_leaves_a_returnable_point(setup):
     else:
         assert not res.state.done and res.state.least is not None
         assert res.theta.tolist() == res.state.least[0]
+
+
+def test_a_failed_step_check_sends_the_search_on_at_a_quarter_step_with_a_fresh_budget(setup):
+    # dt_tol = 1e-12 without nudges: the plain rule, which any change of the step fails, so the step check
+    # at the incumbent must fail at the run's step; the search goes on at dt/4 (at most refine = 1 times) and
+    # the checks after it start there
+    lc, spec, ev, theta0 = setup
+    s = sc.Settings(**{**BASE, "refine": 1, "dt_tol": 1e-12, "check_plants": 4, "budget": 300.0})
+    res = sc.tune(lc.case, PARAM, CFG, spec, theta0, settings=s, log=None)
+    st = res.state
+    (ref,) = st.refinements
+    assert ref["kind"] == "step_check" and not ref["passed"] and ref["dt"] == CFG.dt
+    assert st.dt == CFG.dt / 4 and res.train_dt == CFG.dt / 4
+    assert [c["dt"] for c in res.step_checks] == [CFG.dt / 4]  # refine spent: one check, at the finer step
+    dts = [g["dt"] for g in st.gens]
+    k = dts.index(CFG.dt / 4)
+    assert set(dts[:k]) == {CFG.dt} and set(dts[k:]) == {CFG.dt / 4}  # every generation after it at dt/4
+    # a fresh budget: the first search ran to its own (or converged), the refined one beyond it, up to 2 budgets
+    assert st.gens[k - 2]["sim_equivalents"] < s.budget and st.gens[-1]["sim_equivalents"] > s.budget
+    assert st.gens[-2]["sim_equivalents"] < 2 * s.budget

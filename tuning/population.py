@@ -168,77 +168,107 @@ def tune(case, param: Parameterisation, config, spec, theta0, *, settings: sc.Se
             st.archive = _keep([], r.theta0[None], f, s.archive)
         else:
             st.least = [r.theta0.tolist(), float(v[0])]
-    stop = "converged" if st.gens and st.gens[-1].get("stop") else "budget"
-    while stop == "budget" and counter.sim_equivalents() < s.budget:
-        prob = problem()
-        np.random.set_state(rng)
-        pop = np.asarray(es.ask())
-        v, f, _ = prob.many(pop)
-        es.tell(list(pop), np.where(v > 0, 1e3 + v, f).tolist())
-        rng = np.random.get_state()
-        st.gen += 1
-        ok = v == 0
-        best_before = st.archive[0][1] if st.archive else math.inf
-        if ok.any():
-            st.archive = _keep(st.archive, pop[ok], f[ok], s.archive)
-            if st.archive[0][1] < best_before - GAIN:
-                st.last_gain = st.gen
-        elif st.least is None or v.min() < st.least[1]:
-            st.least = [pop[int(np.argmin(v))].tolist(), float(v.min())]
-        inc = st.archive[0][0] if st.archive else None
-        if pool is not None and inc is not None and st.gen % s.every == 0 and st.checked != inc:
-            pool_check(inc)
+    def search():
+        """Generations until the incumbent converges or the budget is spent (``st.stopped`` says which)."""
+        nonlocal rng
+        limit = s.budget * (1 + len(st.refinements))  # each refinement of the step: a fresh budget at that step
+        while not st.stopped and counter.sim_equivalents() < limit:
+            prob = problem()
+            np.random.set_state(rng)
+            pop = np.asarray(es.ask())
+            v, f, _ = prob.many(pop)
+            es.tell(list(pop), np.where(v > 0, 1e3 + v, f).tolist())
+            rng = np.random.get_state()
+            st.gen += 1
+            ok = v == 0
+            best_before = st.archive[0][1] if st.archive else math.inf
+            if ok.any():
+                st.archive = _keep(st.archive, pop[ok], f[ok], s.archive)
+                if st.archive[0][1] < best_before - GAIN:
+                    st.last_gain = st.gen
+            elif st.least is None or v.min() < st.least[1]:
+                st.least = [pop[int(np.argmin(v))].tolist(), float(v.min())]
             inc = st.archive[0][0] if st.archive else None
-        st.gens.append({"generation": st.gen, "sim_equivalents": counter.sim_equivalents(),
-                        "wall_s": time.time() - r.t_start, "best_f": st.archive[0][1] if st.archive else None,
-                        "feasible": int(ok.sum()), "set_size": prob.n, "sigma": float(es.sigma)})
-        if progress:
-            progress(min(99, int(100 * counter.sim_equivalents() / s.budget)), 100,
-                     f"F {st.archive[0][1]:.4g}" if st.archive else "no feasible member yet")
-        converged = (inc is not None and (pool is None or (st.checked == inc and st.clean))
-                     and st.gen - st.last_gain >= s.patience)
-        if converged:
-            th = np.asarray(inc)
-            if len(st.refinements) < s.refine:  # the step follows the candidate (tuning.scenario.round_check)
-                rc = sc.round_check(case, param, r.run_cfg, s, th, plants())
-                counter.value_plants += 4 * sc._n(plants()) * counter.weight
-                if not rc["passed"]:
-                    st.refinements.append({"round": len(st.rounds), "generation": st.gen, **rc})
-                    st.dt = rc["dt_fine"]
-                    counter.weight *= 4
-                    say(f"[tune] generation {st.gen}: at dt = {st.dt:g} s the incumbent leaves its constraints; "
-                        "the search goes on at that step")
-                    retrain(r.train, st.dt)
-                    converged = False
-            if converged and pool is not None and sc.horizon_of(r.train) < sc.horizon_of(config):
-                ev_case = sc.evaluator(case, param, sc.at_step(config, st.dt), s, stiffness_dt=sc.step_of(config))
-                n_late, late_pick, late_h = sc.late_check(ev_case, th, pool, in_set, s, counter)
-                if n_late:  # they join S, and the search runs twice as long from now on
-                    t_old = sc.horizon_of(r.train)
-                    t_new = min(2 * t_old, sc.horizon_of(config))
-                    st.late.append({"round": len(st.rounds), "generation": st.gen, "T": t_old, "T_new": t_new,
-                                    "plants": n_late, "hmax": late_h, "added": late_pick})
-                    in_set[late_pick] = True
-                    st.added = st.added + late_pick
-                    st.T = t_new
-                    counter.weight *= t_new / t_old
-                    say(f"[tune] generation {st.gen}: {n_late} pool plants leave kb or the barrier within the case's "
-                        f"{sc.horizon_of(config):g} s but not within {t_old:g} s; the search runs {t_new:g} s from now on")
-                    retrain(sc.training_config(config, s, t_new), st.dt)
-                    converged = False
-        if converged:
-            stop = st.gens[-1]["stop"] = "converged"
+            if pool is not None and inc is not None and st.gen % s.every == 0 and st.checked != inc:
+                pool_check(inc)
+                inc = st.archive[0][0] if st.archive else None
+            st.gens.append({"generation": st.gen, "sim_equivalents": counter.sim_equivalents(),
+                            "wall_s": time.time() - r.t_start, "best_f": st.archive[0][1] if st.archive else None,
+                            "feasible": int(ok.sum()), "set_size": prob.n, "sigma": float(es.sigma), "dt": st.dt})
+            if progress:
+                progress(min(99, int(100 * counter.sim_equivalents() / limit)), 100,
+                         f"F {st.archive[0][1]:.4g}" if st.archive else "no feasible member yet")
+            if (inc is not None and (pool is None or (st.checked == inc and st.clean))
+                    and st.gen - st.last_gain >= s.patience and accepted(np.asarray(inc))):
+                st.stopped = "converged"
             _save(st, es, rng, checkpoint, meta)
+        st.stopped = st.stopped or "budget"
+
+    def accepted(th) -> bool:
+        """The round check and the late check at a converged incumbent; False if either changed the search."""
+        if len(st.refinements) < s.refine:  # the step follows the candidate (tuning.scenario.round_check)
+            rc = sc.round_check(case, param, r.run_cfg, s, th, plants())
+            counter.value_plants += 4 * sc._n(plants()) * counter.weight
+            if not rc["passed"]:
+                refine({"kind": "round_check", **rc})
+                return False
+        if pool is not None and sc.horizon_of(r.train) < sc.horizon_of(config):
+            ev_case = sc.evaluator(case, param, sc.at_step(config, st.dt), s, stiffness_dt=sc.step_of(config))
+            n_late, late_pick, late_h = sc.late_check(ev_case, th, pool, in_set, s, counter)
+            if n_late:  # they join S, and the search runs twice as long from now on
+                t_old = sc.horizon_of(r.train)
+                t_new = min(2 * t_old, sc.horizon_of(config))
+                st.late.append({"round": len(st.rounds), "generation": st.gen, "T": t_old, "T_new": t_new,
+                                "plants": n_late, "hmax": late_h, "added": late_pick})
+                in_set[late_pick] = True
+                st.added = st.added + late_pick
+                st.T = t_new
+                counter.weight *= t_new / t_old
+                say(f"[tune] generation {st.gen}: {n_late} pool plants leave kb or the barrier within the case's "
+                    f"{sc.horizon_of(config):g} s but not within {t_old:g} s; the search runs {t_new:g} s from now on")
+                retrain(sc.training_config(config, s, t_new), st.dt)
+                return False
+        return True
+
+    def refine(check: dict):
+        """The search goes on at a quarter of its step (the incumbent's numbers were the integrator's)."""
+        st.refinements.append({"round": len(st.rounds), "generation": st.gen, **check})
+        st.dt = st.dt / 4  # (both checks' dt_fine)
+        counter.weight *= 4
+        say(f"[tune] generation {st.gen}: the incumbent fails the {check['kind'].replace('_', ' ')} at dt = "
+            f"{check['dt']:g} s; the search goes on at {st.dt:g} s with a fresh budget")
+        retrain(r.train, st.dt)
+
+    def certify() -> int:
+        """The returned point: one the pool is clean at, down the archive (at most FINAL_TRIES passes)."""
+        tries = 0
+        while (pool is not None and st.archive and not (st.checked == st.archive[0][0] and st.clean)
+               and tries < FINAL_TRIES):
+            if st.checked == st.archive[0][0] and not st.rounds[-1]["added"]:
+                break  # the pool's violators at this point are in S already (a plant the batch's chaos moves
+                # across its margin): another pass would see the same
+            pool_check(st.archive[0][0])
+            tries += 1
+        return tries
+
+    first_check = None
+    while True:
+        search()
+        tries = certify()
+        if not st.archive or len(st.refinements) >= s.refine:
             break
+        # the quarter-step check that close_run ends with, at the incumbent: if it fails, the search goes on
+        # a quarter step finer ("re-run at the finer step"), not the check at a looser tolerance
+        th = np.asarray(st.archive[0][0])
+        chk = sc.counted_step_check(case, param, config, sc.at_step(config, st.dt), s, th,
+                                    sc.check_set(r.ev, th, r.base, pool, st, s, last_pool), counter)
+        if chk["passed"]:
+            first_check = chk
+            break
+        st.stopped = ""
+        refine({"kind": "step_check", **chk})
         _save(st, es, rng, checkpoint, meta)
-    # the returned point: one the pool is clean at, down the archive
-    tries = 0
-    while pool is not None and st.archive and not (st.checked == st.archive[0][0] and st.clean) and tries < FINAL_TRIES:
-        if st.checked == st.archive[0][0] and not st.rounds[-1]["added"]:
-            break  # the pool's violators at this point are in S already (a plant the batch's chaos moves
-            # across its margin): another pass would see the same
-        pool_check(st.archive[0][0])
-        tries += 1
+    stop = st.stopped
     if st.archive:
         st.theta = st.archive[0][0]
         st.done = pool is None or (st.checked == st.theta and st.clean)
@@ -251,4 +281,4 @@ def tune(case, param: Parameterisation, config, spec, theta0, *, settings: sc.Se
                    "sigma": float(es.sigma), "wall_s": time.time() - r.t_start})
     say(f"[tune] {stop} after {st.gen} generations, {counter.sim_equivalents():.0f} sim-eq, |S| = "
         f"{sc._n(plants())}, F {st.log[-1]['f']}")
-    return sc.close_run(case, param, config, spec, s, r, last_pool, progress, 99, 100, say)
+    return sc.close_run(case, param, config, spec, s, r, last_pool, progress, 99, 100, say, first_check)

@@ -664,6 +664,7 @@ class State:
     last_gain: int = 0  # the last generation that lowered the incumbent's F by more than 0.01
     least: list | None = None  # [θ, V] of the least violating member seen (returned if none is ever feasible)
     gens: list = field(default_factory=list)  # one row per generation
+    stopped: str = ""  # "" while the search runs, then "converged" or "budget"
 
     def save(self, path: Path, meta: dict):
         d = dataclasses.asdict(self)
@@ -1527,29 +1528,48 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
     return close_run(case, param, config, spec, settings, r, last_pool, progress, settings.rounds + 1, total, say)
 
 
+def check_set(ev: Evaluator, theta, base: dict, pool: dict | None, st: State, settings: Settings, last_pool):
+    """The plants of the quarter-step check: S and the ``check_plants`` pool plants nearest their
+    constraints at θ (from ``last_pool`` = (θ, the pool's values there) where it is at θ)."""
+    plants = _scenarios(base, pool, st)
+    if pool is None or not settings.check_plants:
+        return plants
+    if last_pool is not None and np.array_equal(last_pool[0], theta):
+        pm = last_pool[1]  # computed by the last cut at this θ
+    else:  # resumed after the last cut: not in memory
+        pm = ev.pool(theta, pool, settings.chunk)
+        st.counter.value_plants += settings.pool * st.counter.weight
+    top = np.argsort(-pm["h"].max(axis=1), kind="stable")[: settings.check_plants]
+    return _cat(plants, _take(pool, top))
+
+
+def counted_step_check(case, param, config, cfg, settings: Settings, theta, plants: dict, counter: Counter) -> dict:
+    """:func:`step_check` at ``cfg`` (the case's ``config`` at the run's step), its runs counted."""
+    chk = step_check(case, param, cfg, settings, theta, plants)
+    counter.value_plants += round((5 + settings.nudges) * chk["n"] * step_of(config) / step_of(cfg))
+    return chk
+
+
 def close_run(case, param: Parameterisation, config, spec, settings: Settings, r: Run, last_pool, progress, done: int,
-              total: int, say) -> Result:
+              total: int, say, first_check: dict | None = None) -> Result:
     """The checks every strategy ends with, at θ = the state's: the quarter-step check on S and the pool's
     most active plants, refined down to the step where it passes (at most ``refine`` quarter steps, less
     those the search took), and the held-out check (start against tuned) at that step, on the case's
-    own horizon. ``last_pool``: (θ, the pool's values there) if the search has them."""
+    own horizon. ``last_pool``: (θ, the pool's values there) if the search has them; ``first_check``:
+    the step check at θ and the run's step if the search has run it already."""
     st, pool, ev, counter = r.state, r.pool, r.ev, r.state.counter
     theta = np.asarray(st.theta)
     plants = _scenarios(r.base, pool, st)
-    chk_plants = plants
-    if pool is not None and settings.check_plants:
-        if last_pool is not None and np.array_equal(last_pool[0], theta):
-            pm = last_pool[1]  # computed by the last round's cut at this θ
-        else:  # resumed after the last round: not in memory
-            pm = ev.pool(theta, pool, settings.chunk)
-            counter.value_plants += settings.pool * counter.weight
-        top = np.argsort(-pm["h"].max(axis=1), kind="stable")[: settings.check_plants]
-        chk_plants = _cat(plants, _take(pool, top))
+    chk_plants = None if first_check is not None else check_set(ev, theta, r.base, pool, st, settings, last_pool)
     # the step check and the held-out check run the case's own horizon, at the step the rounds ended at
     checks, cfg = [], config if st.dt == step_of(config) else at_step(config, st.dt)
     for _ in range(1 + settings.refine - len(st.refinements)):  # the reported numbers are taken where they have converged
-        chk = step_check(case, param, cfg, settings, theta, chk_plants)
-        counter.value_plants += round((5 + settings.nudges) * chk["n"] * step_of(config) / step_of(cfg))
+        if first_check is not None and not checks and first_check["dt"] == step_of(cfg):
+            chk = first_check
+        else:
+            if chk_plants is None:
+                chk_plants = check_set(ev, theta, r.base, pool, st, settings, last_pool)
+            chk = counted_step_check(case, param, config, cfg, settings, theta, chk_plants, counter)
         checks.append(chk)
         say(f"[tune] step check on {chk['n']} plants, dt = {step_of(cfg):g} s against {chk['dt_fine']:g} s: largest change "
             f"{chk['worst']:.3g} ({'passed' if chk['passed'] else 'failed'}; joint rank score {chk['joint_statistic']:.3g} "
