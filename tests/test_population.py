@@ -112,3 +112,17 @@ def test_a_failed_step_check_sends_the_search_on_at_a_quarter_step_with_a_fresh_
     # a fresh budget: the first search ran to its own (or converged), the refined one beyond it, up to 2 budgets
     assert st.gens[k - 2]["sim_equivalents"] < s.budget and st.gens[-1]["sim_equivalents"] > s.budget
     assert st.gens[-2]["sim_equivalents"] < 2 * s.budget
+
+
+def test_ranks_put_feasible_members_first_and_break_ties_at_the_resolution_by_margin():
+    v = np.array([0.0, 0.3, 0.0, 0.0, 0.1])
+    f = np.array([-9.0, -20.0, -15.0, -14.0, -30.0])
+    hmax = np.array([-0.1, 0.5, -0.05, -0.4, 0.2])
+    # without a floor: F decides among the feasible (2, 3, 0), the infeasible follow by their violation
+    r = pop.ranks(v, f, hmax, None)
+    assert list(np.argsort(r, kind="stable")) == [2, 3, 0, 4, 1]
+    assert r[1] == 1e3 + 0.3 and r[4] == 1e3 + 0.1
+    # with a cutoff at -12: members 2 and 3 are both below it, tied on F, and the one with more margin wins
+    r = pop.ranks(v, f, hmax, -12.0)
+    assert list(np.argsort(r, kind="stable")) == [3, 2, 0, 4, 1]
+    assert pop.rank_key(-15.0, -0.05, -12.0) == (-12.0, -0.05) and pop.rank_key(-15.0, -0.05, None) == (-15.0, 0.0)

@@ -72,10 +72,35 @@ def _screen(ev: sc.Evaluator, thetas: np.ndarray, plants: dict, settings: sc.Set
     return sc.violation(v["h"].reshape(len(rows), -1), settings.slack)[:k], v
 
 
-def _keep(archive: list, thetas, fs, size: int) -> list:
-    """The archive with the new feasible members (θ, F), best F first, ``size`` at most (stable order)."""
-    merged = archive + [[np.asarray(t, float).tolist(), float(f)] for t, f in zip(thetas, fs)]
-    return sorted(merged, key=lambda e: e[1])[:size]
+def rank_key(f: float, hmax: float, cutoff: float | None) -> tuple:
+    """A feasible member's place: by F; with a resolution floor (``cutoff`` = ln(2·floor), F of typical
+    errors at the sensor's resolution), F below the cutoff counts as the cutoff and ties rank by the
+    largest constraint value, most margin first. Below the resolution there is nothing to win, and the
+    freedom left goes to robustness instead of into the corner where the error is made of bursts
+    (docs/scenario_tuning.md, "One CMA-ES run with cutting planes as a strategy")."""
+    return (max(f, cutoff), hmax) if cutoff is not None else (f, 0.0)
+
+
+def _keep(archive: list, thetas, fs, hs, size: int, cutoff: float | None) -> list:
+    """The archive with the new feasible members [θ, F, max h], best first (:func:`rank_key`), ``size``
+    at most (stable order)."""
+    merged = archive + [[np.asarray(t, float).tolist(), float(f), float(h)] for t, f, h in zip(thetas, fs, hs)]
+    return sorted(merged, key=lambda e: rank_key(e[1], e[2], cutoff))[:size]
+
+
+def ranks(v, f, hmax, cutoff: float | None) -> np.ndarray:
+    """CMA-ES's values for a generation: feasible members by :func:`rank_key` (0, 1, …) ahead of every
+    infeasible one (1e3 + its violation)."""
+    out = 1e3 + np.asarray(v, float)
+    ok = np.flatnonzero(np.asarray(v) == 0)
+    order = sorted(ok, key=lambda i: rank_key(float(f[i]), float(hmax[i]), cutoff))
+    out[np.asarray(order, int)] = np.arange(len(order), dtype=float)
+    return out
+
+
+def cutoff_of(ev: sc.Evaluator, settings: sc.Settings) -> float | None:
+    """ln(2·floor) of the resolution floor in F's units (mm²·s over the run's window), None without one."""
+    return math.log(2.0 * ev.floor) if settings.resolution > 0 and ev.floor > 0 else None
 
 
 def rejudge(ev: sc.Evaluator, archive: list, plants: dict, settings: sc.Settings, counter: sc.Counter,
@@ -86,8 +111,9 @@ def rejudge(ev: sc.Evaluator, archive: list, plants: dict, settings: sc.Settings
         return []
     th = np.array([e[0] for e in archive])
     v, vals = _screen(ev, th, plants, settings, counter)
-    f = [sc.measure_value(row[:n_obj], settings) for row in vals["logise"][: len(th)]]
-    return _keep([], th[v == 0], np.asarray(f)[v == 0], settings.archive)
+    f = np.array([sc.measure_value(row[:n_obj], settings) for row in vals["logise"][: len(th)]])
+    hm = vals["h"][: len(th)].reshape(len(th), -1).max(axis=1)
+    return _keep([], th[v == 0], f[v == 0], hm[v == 0], settings.archive, cutoff_of(ev, settings))
 
 
 def tune(case, param: Parameterisation, config, spec, theta0, *, settings: sc.Settings = sc.Settings(),
@@ -132,11 +158,13 @@ def tune(case, param: Parameterisation, config, spec, theta0, *, settings: sc.Se
             st.added = st.added + pick
             if st.archive:
                 th = np.array([e[0] for e in st.archive])
-                v, _ = _screen(r.ev, th, sc._take(pool, np.asarray(pick)), s, counter)
+                v, vals = _screen(r.ev, th, sc._take(pool, np.asarray(pick)), s, counter)
+                hm = vals["h"][: len(th)].reshape(len(th), -1).max(axis=1)
                 dropped = int(np.sum(v > 0))
                 if dropped == len(v):  # every member breaches a new plant: the least violating is what there is
                     st.least = [st.archive[int(np.argmin(v))][0], float(v.min())]
-                st.archive = [e for e, ok in zip(st.archive, v == 0) if ok]
+                kept = [[e[0], e[1], max(e[2], float(h))] for e, h, ok in zip(st.archive, hm, v == 0) if ok]
+                st.archive = _keep(kept, [], [], [], s.archive, cutoff_of(r.ev, s))
         st.checked, st.clean = np.asarray(theta, float).tolist(), clean
         prob = problem()
         row = {"round": len(st.rounds), "generation": st.gen, "set_size": prob.n,
@@ -163,11 +191,12 @@ def tune(case, param: Parameterisation, config, spec, theta0, *, settings: sc.Se
         st.checked, st.clean, st.last_gain = None, False, st.gen
 
     if st.gen == 0 and not st.gens:  # the start itself: if it is feasible, it is the first incumbent
-        v, f, _ = problem().many(r.theta0[None])
+        v, f, h0 = problem().many(r.theta0[None])  # (V, F, max h)
         if v[0] == 0:
-            st.archive = _keep([], r.theta0[None], f, s.archive)
+            st.archive = _keep([], r.theta0[None], f, h0, s.archive, cutoff_of(r.ev, s))
         else:
             st.least = [r.theta0.tolist(), float(v[0])]
+
     def search():
         """Generations until the incumbent converges or the budget is spent (``st.stopped`` says which)."""
         nonlocal rng
@@ -176,15 +205,17 @@ def tune(case, param: Parameterisation, config, spec, theta0, *, settings: sc.Se
             prob = problem()
             np.random.set_state(rng)
             pop = np.asarray(es.ask())
-            v, f, _ = prob.many(pop)
-            es.tell(list(pop), np.where(v > 0, 1e3 + v, f).tolist())
+            v, f, hmax = prob.many(pop)
+            cut_f = cutoff_of(r.ev, s)
+            es.tell(list(pop), ranks(v, f, hmax, cut_f).tolist())
             rng = np.random.get_state()
             st.gen += 1
             ok = v == 0
-            best_before = st.archive[0][1] if st.archive else math.inf
+            before = rank_key(*st.archive[0][1:], cut_f) if st.archive else (math.inf, math.inf)
             if ok.any():
-                st.archive = _keep(st.archive, pop[ok], f[ok], s.archive)
-                if st.archive[0][1] < best_before - GAIN:
+                st.archive = _keep(st.archive, pop[ok], f[ok], hmax[ok], s.archive, cut_f)
+                now = rank_key(*st.archive[0][1:], cut_f)
+                if now[0] < before[0] - GAIN or (now[0] == before[0] and now[1] < before[1] - GAIN):
                     st.last_gain = st.gen
             elif st.least is None or v.min() < st.least[1]:
                 st.least = [pop[int(np.argmin(v))].tolist(), float(v.min())]

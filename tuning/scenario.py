@@ -331,6 +331,7 @@ class Evaluator:
         t0, t1 = (config.config if self.rig else config).window
         # the resolution floor of F, in mm²·s: the ISE of an RMS error of ``resolution`` over the window
         floor = (settings.resolution * 1e3) ** 2 * (t1 - t0)
+        self.floor = floor
         if self.rig and kappa > 0:
             raise CaseError(f"tuning.stiffness = {kappa!r}: the rig's controller is sampled at rig.Ts, so the "
                             "continuous loop's fastest mode does not bound its step; use 0 on a [rig] case "
