@@ -906,7 +906,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Tune a controller's gains ([tuning] table, docs/tuning.md). The default method "
                                    "(scenario) minimises the mean log ISE over sampled plants of the case's "
                                    "[uncertainty] subject to kb, the barrier, the step's stability and the drive's "
-                                   "range on every scenario plant, by SQP with cutting planes, then checks the result "
+                                   "range on every scenario plant, by SQP with cutting planes ([tuning] strategy = "
+                                   "\"population\": one CMA-ES run with cutting planes), then checks the result "
                                    "at a quarter step and on 1,000 unseen plants. Writes gains.toml (a gains file for "
                                    "--gains), history.json, heldout.json and plots; --resume continues from the "
                                    "checkpoint. [tuning] method = \"adam\" is the earlier Adam tuner.")
