@@ -1,6 +1,11 @@
 """One CMA-ES run with cutting planes on the tuner's own problem: does a population search that keeps
 its distribution while the scenario set grows do better than SLSQP rounds?
 
+Kept to reproduce the measurements it made (docs/scenario_tuning.md, "Against CMA-ES on the tuner's
+own problem"). The tool built from it is ``phajax tune --set tuning.strategy='"population"'``
+(tuning/population.py), which adds an archive (this script returns nothing when a late cut drops its
+incumbent), resume, the re-run at the finer step and the floor's tie rule.
+
     python -m experiments.cma_cutting_planes [--gains START.toml] [--case CASE.toml] [--budget 11000]
         [--every 10] [--patience 30] [--popsize 16] [--sigma 1] [--seed 0] [--heldout 1000] --out DIR
 

@@ -587,7 +587,8 @@ def _print_heldout(res, s, loaded, say=print):
             f"and {more} would go on cutting")
     if res.eval_dt != dt0:
         where = "where they have converged" if chk["passed"] else "the finest step checked, and they have NOT converged there"
-        why = ("the step the last rounds were solved at" if res.eval_dt == res.train_dt
+        why = (("the step the search ended at" if s.strategy == "population" else "the step the last rounds were solved at")
+               if res.eval_dt == res.train_dt
                else f"at dt = {res.train_dt:g} s they move by more than {s.dt_tol:.0%}")
         say(f"note: the numbers below are at dt = {res.eval_dt:g} s, {where}; {why}")
     for lt in res.state.late:

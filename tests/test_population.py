@@ -1,20 +1,16 @@
-"""``strategy = "population"`` (tuning/population.py): one CMA-ES run with cutting planes.
-
-The same 0.2 s problem as tests/test_scenario.py (its compiled functions are shared)."""
+"""``strategy = "population"`` (tuning/population.py): one CMA-ES run with cutting planes."""
 
 import json
 
 import numpy as np
 import pytest
+from test_scenario import CFG, PARAM  # the same 0.2 s problem: its compiled functions are shared
 
 import phajax
 from phajax import uncertainty as unc
 from tuning import population as pop
 from tuning import scenario as sc
-from tuning.parameterisation import Parameterisation
 
-CFG = phajax.SimConfig(T=0.2, window=(0.1, 0.2))
-PARAM = Parameterisation("spc")
 # 2 training plants, a pool of 8 whose worst plants breach a 0.3 margin at the paper's gains, so cuts add plants
 BASE = dict(strategy="population", samples=2, pool=8, add=2, margin=0.3, budget=500.0, every=2, patience=3,
             popsize=8, archive=4, chunk=8, heldout=0, check_plants=0, refine=0, nudges=0)
@@ -23,10 +19,8 @@ BASE = dict(strategy="population", samples=2, pool=8, add=2, margin=0.3, budget=
 @pytest.fixture(scope="module")
 def setup():
     lc = phajax.load_case("phajax/cases/paper_sim_uncertain.toml")
-    spec = unc.parse(lc.uncertainty, lc.case)
     ev = sc.evaluator(lc.case, PARAM, CFG, sc.Settings())
-    theta0 = np.asarray(PARAM.from_gains(lc.case.gains, ev.kb, ev.e1_0))
-    return lc, spec, ev, theta0
+    return lc, unc.parse(lc.uncertainty, lc.case), ev, np.asarray(PARAM.from_gains(lc.case.gains, ev.kb, ev.e1_0))
 
 
 @pytest.fixture(scope="module")
