@@ -506,7 +506,11 @@ def _tune_scenario(args, loaded, raw, plan, out: Path) -> int:
     target = loaded.rig if loaded.rig is not None else loaded.config  # the virtual rig, or the simulation
     bar = (_bar(args, 100, f"tune {loaded.controller}", "% of budget") if s.strategy == "population"
            else _bar(args, s.rounds + 2, f"tune {loaded.controller}", "rounds"))
-    res = scenario.tune(loaded.case, plan.param, target, spec, theta0, settings=s,
+    if s.strategy == "population":
+        from tuning import population as strategy
+    else:
+        strategy = scenario
+    res = strategy.tune(loaded.case, plan.param, target, spec, theta0, settings=s,
                         checkpoint=out / "checkpoint.json", resume=args.resume, meta=meta,
                         progress=lambda k, n, txt: bar.update(k, txt), log=None)
     bar.close()

@@ -26,7 +26,7 @@ def setup():
 @pytest.fixture(scope="module")
 def full(setup):
     lc, spec, ev, theta0 = setup
-    return sc.tune(lc.case, PARAM, CFG, spec, theta0, settings=sc.Settings(**BASE), log=None)
+    return pop.tune(lc.case, PARAM, CFG, spec, theta0, settings=sc.Settings(**BASE), log=None)
 
 
 def test_the_result_is_feasible_on_its_scenario_set_and_the_pool_is_clean_where_it_says(setup, full):
@@ -62,10 +62,10 @@ def test_resume_after_a_kill_mid_search_ends_in_the_same_gains_and_history(setup
             raise Kill
 
     with pytest.raises(Kill):
-        sc.tune(lc.case, PARAM, CFG, spec, theta0, settings=s, checkpoint=ck, meta={"m": 1}, progress=kill, log=None)
+        pop.tune(lc.case, PARAM, CFG, spec, theta0, settings=s, checkpoint=ck, meta={"m": 1}, progress=kill, log=None)
     gen = json.loads(ck.read_text())["state"]["gen"]
     assert 0 < gen < full.state.gen and pop.cma_file(ck).exists()
-    resumed = sc.tune(lc.case, PARAM, CFG, spec, theta0, settings=s, checkpoint=ck, resume=True, meta={"m": 1},
+    resumed = pop.tune(lc.case, PARAM, CFG, spec, theta0, settings=s, checkpoint=ck, resume=True, meta={"m": 1},
                       log=None)
     np.testing.assert_array_equal(full.theta, resumed.theta)
     strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]  # noqa: E731
@@ -79,7 +79,7 @@ def test_a_dropped_incumbent_leaves_a_returnable_point(setup):
     # there is, and a run that loses it must still return the least violating point, marked not done
     lc, spec, ev, theta0 = setup
     s = sc.Settings(**{**BASE, "archive": 1, "margin": 0.6, "budget": 200.0})
-    res = sc.tune(lc.case, PARAM, CFG, spec, theta0, settings=s, log=None)
+    res = pop.tune(lc.case, PARAM, CFG, spec, theta0, settings=s, log=None)
     assert np.all(np.isfinite(res.theta))
     if res.state.archive:
         assert res.theta.tolist() == res.state.archive[0][0]
@@ -94,7 +94,7 @@ def test_a_failed_step_check_sends_the_search_on_at_a_quarter_step_with_a_fresh_
     # the checks after it start there
     lc, spec, ev, theta0 = setup
     s = sc.Settings(**{**BASE, "refine": 1, "dt_tol": 1e-12, "check_plants": 4, "budget": 300.0})
-    res = sc.tune(lc.case, PARAM, CFG, spec, theta0, settings=s, log=None)
+    res = pop.tune(lc.case, PARAM, CFG, spec, theta0, settings=s, log=None)
     st = res.state
     (ref,) = st.refinements
     assert ref["kind"] == "step_check" and not ref["passed"] and ref["dt"] == CFG.dt

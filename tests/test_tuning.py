@@ -426,7 +426,7 @@ def test_the_printout_says_when_the_run_stopped_with_pool_plants_outside_its_con
     chk = {"rel_change": {"median_ise": 0.001}, "allowed": {"median_ise": 0.01}, "nudges": 0, "dt": 2.5e-4,
            "dt_fine": 6.25e-5, "n": 4, "passed": True}
     rounds = [{"pool_violating": 37, "pool_hmax": 0.073, "pool_hmax_by": {"e1": -2.6, "stiffness": 0.073}}]
-    settings = SimpleNamespace(rounds=4, pool=1000, dt_tol=0.01)
+    settings = SimpleNamespace(rounds=4, pool=1000, dt_tol=0.01, strategy="rounds")
     loaded = SimpleNamespace(rig=None, config=SimpleNamespace(dt=2.5e-4, T=20.0), controller="spc")
 
     def printed(done: bool, start="note: the run stopped", train_T=20.0, late=()) -> list:

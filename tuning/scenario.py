@@ -1410,19 +1410,17 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
     a growing scenario set, then the quarter-step check and the held-out check. A round whose result
     fails :func:`round_check` is solved again at a quarter of the training step, which stays the
     run's from then on (at most ``refine`` times); the stiffness stays at the case's step.
-    ``strategy = "population"`` runs :func:`tuning.population.tune` instead (one CMA-ES run with
-    cutting planes); the checks after it are the same (:func:`close_run`).
+    ``strategy = "population"`` is :func:`tuning.population.tune` (one CMA-ES run with cutting
+    planes), which ends in the same checks (:func:`close_run`).
 
     ``checkpoint``: a JSON file written after every round; with ``resume`` the run continues from it
     and ends with the same numbers as an uninterrupted run. ``progress(done, total, text)`` is called
     after each round and check; ``log(text)`` gets one line per round (``None``: silent).
     ``config``: the simulation's :class:`~phajax.simulate.SimConfig`, or a
     :class:`~phajax.rig.case.RigSetup` to tune on the virtual rig."""
-    if settings.strategy == "population":
-        from .population import tune as tune_population  # noqa: PLC0415 (population builds on this module)
-
-        return tune_population(case, param, config, spec, theta0, settings=settings, checkpoint=checkpoint,
-                               resume=resume, meta=meta, progress=progress, log=log)
+    if settings.strategy != "rounds":  # tuning.population builds on this module, not the other way round
+        raise ValueError(f"tuning.scenario.tune runs strategy = \"rounds\"; strategy = {settings.strategy!r} is "
+                         "tuning.population.tune")
     say = log or (lambda *_: None)
     meta = meta or {}
     r = open_run(case, param, config, spec, theta0, settings, checkpoint, resume, meta, say)
