@@ -247,17 +247,10 @@ def tune(case, param: Parameterisation, config, spec, theta0, *, settings: sc.Se
             ev_case = sc.evaluator(case, param, sc.at_step(config, st.dt), s, stiffness_dt=sc.step_of(config))
             n_late, late_pick, late_h = sc.late_check(ev_case, th, pool, in_set, s, counter)
             if n_late:  # they join S, and the search runs twice as long from now on
-                t_old = sc.horizon_of(r.train)
-                t_new = min(2 * t_old, sc.horizon_of(config))
-                st.late.append({"round": len(st.rounds), "generation": st.gen, "T": t_old, "T_new": t_new,
-                                "plants": n_late, "hmax": late_h, "added": late_pick})
                 in_set[late_pick] = True
-                st.added = st.added + late_pick
-                st.T = t_new
-                counter.weight *= t_new / t_old
-                say(f"[tune] generation {st.gen}: {n_late} pool plants leave kb or the barrier within the case's "
-                    f"{sc.horizon_of(config):g} s but not within {t_old:g} s; the search runs {t_new:g} s from now on")
-                retrain(sc.training_config(config, s, t_new), st.dt)
+                retrain(sc.lengthen(st, config, s, r.train, (n_late, late_pick, late_h),
+                                    {"round": len(st.rounds), "generation": st.gen}, say, f"generation {st.gen}",
+                                    "the search runs"), st.dt)
                 return False
         return True
 

@@ -1081,6 +1081,22 @@ def late_check(ev_case: Evaluator, theta, pool: dict, in_set: np.ndarray, settin
     return int(bad.sum()), pick, float(hs.max())
 
 
+def lengthen(st: State, config, settings: Settings, train, late: tuple, where: dict, say, label: str, who: str):
+    """After a :func:`late_check` that found plants: they join S, the training horizon doubles (up to the
+    case's) and the run's weight with it; ``late`` = (count, picks, largest h), ``where`` the keys that
+    place the event in ``st.late``. Returns the new training configuration."""
+    n_late, late_pick, late_h = late
+    t_old = horizon_of(train)
+    t_new = min(2 * t_old, horizon_of(config))
+    st.late.append({**where, "T": t_old, "T_new": t_new, "plants": n_late, "hmax": late_h, "added": late_pick})
+    st.added = st.added + late_pick  # (late_check picks only plants not yet in S)
+    st.T = t_new
+    st.counter.weight *= t_new / t_old
+    say(f"[tune] {label}: {n_late} pool plants leave kb or the barrier within the case's "
+        f"{horizon_of(config):g} s but not within {t_old:g} s; {who} {t_new:g} s from now on")
+    return training_config(config, settings, t_new)
+
+
 def box(spec: unc.Spec) -> dict:
     """The uncertainty box {key: (low, high)}: uniform at its ends, normal at ±4 sd (its truncation),
     lognormal at ±4 sd of ln; fixed keys are left out (nothing to search)."""
@@ -1497,17 +1513,11 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
                 n_late, late_pick, late_h = late_check(ev_case, theta, pool, in_set, settings, counter)
                 row.update(late_plants=n_late, late_hmax=late_h, late_added=late_pick)
                 if n_late:  # they join S, and the rounds run twice as long from the next one on
-                    t_old, t_new = horizon_of(train), min(2 * horizon_of(train), horizon_of(config))
-                    st.late.append({"round": st.round, "T": t_old, "T_new": t_new, "plants": n_late,
-                                    "hmax": late_h, "added": late_pick})
-                    st.added = st.added + late_pick  # (late_check picks only plants not yet in S)
-                    st.T, st.done = t_new, False
-                    counter.weight *= t_new / t_old
-                    train = training_config(config, settings, t_new)
+                    st.done = False
+                    train = lengthen(st, config, settings, train, (n_late, late_pick, late_h), {"round": st.round},
+                                     say, f"round {st.round}", "the rounds run")
                     run_cfg = at_step(train, st.dt)
                     ev = evaluator(case, param, run_cfg, settings, stiffness_dt=step_of(config))
-                    say(f"[tune] round {st.round}: {n_late} pool plants leave kb or the barrier within the case's "
-                        f"{horizon_of(config):g} s but not within {t_old:g} s; the rounds run {t_new:g} s from now on")
         else:
             st.done = True
         row.update(gains=gains_dict(param, theta, ev), sim_equivalents=counter.sim_equivalents(),
