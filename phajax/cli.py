@@ -595,10 +595,12 @@ def _print_heldout(res, s, loaded, say=print):
                if res.eval_dt == res.train_dt
                else f"at dt = {res.train_dt:g} s they move by more than {s.dt_tol:.0%}")
         say(f"note: the numbers below are at dt = {res.eval_dt:g} s, {where}; {why}")
-    for lt in res.state.late:
-        say(f"note: after round {lt['round']}, {lt['plants']} pool plants left kb or the barrier (or diverged) within "
-            f"the case's {case_T:g} s but not within the rounds' {lt['T']:g} s; they joined the scenario set and the "
-            f"rounds ran {lt['T_new']:g} s from then on")
+    for lt in res.state.late:  # strategy = "population" places its late checks by generation
+        when, whose, who = ((f"generation {lt['generation']}", "search's", "search") if "generation" in lt
+                            else (f"round {lt['round']}", "rounds'", "rounds"))
+        say(f"note: after {when}, {lt['plants']} pool plants left kb or the barrier, passed the effort bound or diverged within "
+            f"the case's {case_T:g} s but not within the {whose} {lt['T']:g} s; they joined the scenario set and the "
+            f"{who} ran {lt['T_new']:g} s from then on")
     if res.train_T and res.train_T != case_T:
         say(f"note: the {'search' if s.strategy == 'population' else 'rounds'} ran {res.train_T:g} s (tuning.horizon, a quarter of the cost: docs/scenario_tuning.md); "
             f"the step check and the held-out check ran the case's {case_T:g} s")

@@ -312,6 +312,31 @@ def test_the_late_check_lengthens_the_horizon_when_a_pool_plant_leaves_the_barri
     assert plain.state.late == [] and "late_plants" not in plain.state.rounds[0] and plain.train_T == 0.4
 
 
+def test_the_late_check_counts_the_effort_bound(setup):
+    """A pool plant whose peak drive passes u_max at the case's horizon is late, as one past kb or the
+    barrier is: with u_max at the median of the pool's peak drives (measured by an independent evaluation
+    without an effort constraint), the late plants are exactly those past 1 − margin of kb or ρ, past
+    u_max, or diverged; and without the bound the effort plants are not among them."""
+    lc, spec, ev, theta0, plants = setup
+    case_cfg = phajax.SimConfig(T=0.4, window=(0.32, 0.4))
+    pool = sc.plant_values(spec, sc.POOL_OFFSET, np.arange(8))
+    free = sc.Settings(u_max=0.0, chunk=8, margin=0.0)
+    v = sc.evaluator(lc.case, PARAM, case_cfg, free).values(theta0, pool)
+    u_max = float(np.median(v["max_abs_u"]))
+    past_peak = ~v["finite"] | (np.maximum(v["peak_e1"] / ev.kb, v["s_ratio"]) > 1.0)
+    past_u = v["max_abs_u"] > u_max
+    assert past_u.any() and (past_u & ~past_peak).any(), (v["max_abs_u"], past_peak)  # the case tests something
+    none = np.zeros(8, bool)
+    for cfg_s, expect in ((dataclasses.replace(free, u_max=u_max), past_peak | past_u), (free, past_peak)):
+        ev_case = sc.evaluator(lc.case, PARAM, case_cfg, cfg_s)
+        n_late, pick, hmax = sc.late_check(ev_case, theta0, pool, none, cfg_s, sc.Counter())
+        assert n_late == int(expect.sum()) and len(pick) == min(n_late, cfg_s.add)
+        assert set(pick) <= set(np.flatnonzero(expect).tolist())
+        if cfg_s.u_max > 0:
+            assert hmax == pytest.approx(max(np.log(v["max_abs_u"].max() / u_max),
+                                             np.log(np.maximum(v["peak_e1"] / ev.kb, v["s_ratio"]).max())), rel=1e-9)
+
+
 def test_step_check_passes_at_the_paper_gains_on_a_short_run(setup):
     lc, spec, ev, theta0, plants = setup
     chk = sc.step_check(lc.case, PARAM, CFG, sc.Settings(), theta0, plants)

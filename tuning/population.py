@@ -103,6 +103,11 @@ def cutoff_of(ev: sc.Evaluator, settings: sc.Settings) -> float | None:
     return math.log(2.0 * ev.floor) if settings.resolution > 0 and ev.floor > 0 else None
 
 
+def _hmax(vals: dict, n: int) -> np.ndarray:
+    """Each of the first ``n`` members' largest constraint value over the plants of a :func:`_screen`."""
+    return vals["h"][:n].reshape(n, -1).max(axis=1)
+
+
 def rejudge(ev: sc.Evaluator, archive: list, plants: dict, settings: sc.Settings, counter: sc.Counter,
             n_obj: int) -> list:
     """Every archive member on the whole S (after the step or the horizon changed): their new F, and
@@ -112,7 +117,7 @@ def rejudge(ev: sc.Evaluator, archive: list, plants: dict, settings: sc.Settings
     th = np.array([e[0] for e in archive])
     v, vals = _screen(ev, th, plants, settings, counter)
     f = np.array([sc.measure_value(row[:n_obj], settings) for row in vals["logise"][: len(th)]])
-    hm = vals["h"][: len(th)].reshape(len(th), -1).max(axis=1)
+    hm = _hmax(vals, len(th))
     return _keep([], th[v == 0], f[v == 0], hm[v == 0], settings.archive, cutoff_of(ev, settings))
 
 
@@ -159,7 +164,7 @@ def tune(case, param: Parameterisation, config, spec, theta0, *, settings: sc.Se
             if st.archive:
                 th = np.array([e[0] for e in st.archive])
                 v, vals = _screen(r.ev, th, sc._take(pool, np.asarray(pick)), s, counter)
-                hm = vals["h"][: len(th)].reshape(len(th), -1).max(axis=1)
+                hm = _hmax(vals, len(th))
                 dropped = int(np.sum(v > 0))
                 if dropped == len(v):  # every member breaches a new plant: the least violating is what there is
                     st.least = [st.archive[int(np.argmin(v))][0], float(v.min())]

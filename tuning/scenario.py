@@ -37,7 +37,7 @@ The loop, a few named functions on one typed :class:`State`:
 * :func:`late_check` — where the rounds run a shorter horizon than the case's (``horizon``, 5 s: a quarter
   of the cost, the same rough plants as at 20 s, docs/decisions.md §22), the pool once more at the
   case's horizon when a round finds it clean; plants
-  that leave kb or the barrier only later join S, and the rounds' horizon doubles.
+  that leave kb or the barrier, or pass the effort bound, only later join S, and the rounds' horizon doubles.
 * :func:`step_check` — the result at a quarter of the step; :func:`heldout` — an independent sample;
   both at the case's own horizon.
 
@@ -1064,17 +1064,24 @@ def cut(ev: Evaluator, theta, pool: dict, in_set: np.ndarray, settings: Settings
 
 def late_check(ev_case: Evaluator, theta, pool: dict, in_set: np.ndarray, settings: Settings, counter: Counter):
     """The pool at the case's own horizon, where the rounds run a shorter one and found the pool clean:
-    the plants whose exact peak |e1|/kb or |s|/ρ passes 1 − margin, or that diverge, later than the
-    rounds see. Returns (their count, the ``add`` worst of them not in S, the largest log(peak/(1 − margin))).
+    the plants whose exact peak |e1|/kb or |s|/ρ passes 1 − margin, whose peak drive passes ``u_max``
+    (where there is an effort bound), or that diverge, later than the rounds see. Returns (their count,
+    the ``add`` worst of them not in S, the largest of those values: log(peak/(1 − margin)) and
+    log(max |u|/u_max), as the rounds' constraints measure them).
 
     Exact peaks, not the constraints' p-norms: ‖x‖₁₆ over the samples grows with the run's length
     (by up to 4^(1/16) = 1.09 from 5 to 20 s for a stationary x) where the peak does not, so the
-    p-norm would call every plant near its margin late."""
+    p-norm would call every plant near its margin late. The effort bound is checked too: a result
+    whose 5 s runs kept 10 V needed 48 V at 20 s and breached the barrier on 3 held-out plants
+    (population strategy, CMA-ES seed 3, docs/scenario_tuning.md)."""
     pm = ev_case.pool(theta, pool, settings.chunk)
     counter.value_plants += _n(pool)  # at the case's horizon and the case's step: one run each
     counter.value_calls += math.ceil(_n(pool) / settings.chunk)
     peak = np.maximum(pm["peak_e1"] / ev_case.kb, pm["s_ratio"])
-    hs = np.where(pm["finite"], np.log(np.maximum(peak, 1e-300) / (1.0 - settings.margin)), NONFINITE_H)
+    h = np.log(np.maximum(peak, 1e-300) / (1.0 - settings.margin))
+    if settings.u_max > 0:  # the effort constraint has no margin (Evaluator: max |u| / u_max)
+        h = np.maximum(h, np.log(np.maximum(np.asarray(pm["max_abs_u"], float), 1e-300) / settings.u_max))
+    hs = np.where(pm["finite"], h, NONFINITE_H)
     bad = hs > 0
     order = np.argsort(-hs, kind="stable")
     pick = [int(i) for i in order if bad[i] and not in_set[i]][: settings.add]
@@ -1092,7 +1099,7 @@ def lengthen(st: State, config, settings: Settings, train, late: tuple, where: d
     st.added = st.added + late_pick  # (late_check picks only plants not yet in S)
     st.T = t_new
     st.counter.weight *= t_new / t_old
-    say(f"[tune] {label}: {n_late} pool plants leave kb or the barrier within the case's "
+    say(f"[tune] {label}: {n_late} pool plants leave kb or the barrier or pass the effort bound within the case's "
         f"{horizon_of(config):g} s but not within {t_old:g} s; {who} {t_new:g} s from now on")
     return training_config(config, settings, t_new)
 
@@ -1508,7 +1515,7 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
                 row.update(ascent_hmax=float(hv.max()), ascent_found=n_found)
             st.done = row["pool_violating"] == 0 and row["set_hmax"] <= 0 and n_found == 0
             if st.done and horizon_of(train) < horizon_of(config):
-                # the rounds' horizon is shorter than the case's: does a plant leave kb or the barrier later?
+                # the rounds' horizon is shorter than the case's: does a plant leave kb, the barrier or u_max later?
                 ev_case = evaluator(case, param, at_step(config, st.dt), settings, stiffness_dt=step_of(config))
                 n_late, late_pick, late_h = late_check(ev_case, theta, pool, in_set, settings, counter)
                 row.update(late_plants=n_late, late_hmax=late_h, late_added=late_pick)
@@ -1569,7 +1576,7 @@ def close_run(case, param: Parameterisation, config, spec, settings: Settings, r
     st, pool, ev, counter = r.state, r.pool, r.ev, r.state.counter
     theta = np.asarray(st.theta)
     plants = _scenarios(r.base, pool, st)
-    chk_plants = None if first_check is not None else check_set(ev, theta, r.base, pool, st, settings, last_pool)
+    chk_plants = None  # (check_set's plants, chosen where a step check first needs them)
     # the step check and the held-out check run the case's own horizon, at the step the rounds ended at
     checks, cfg = [], config if st.dt == step_of(config) else at_step(config, st.dt)
     for _ in range(1 + settings.refine - len(st.refinements)):  # the reported numbers are taken where they have converged
