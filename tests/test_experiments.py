@@ -361,7 +361,18 @@ def test_step_recheck_reproduces_the_check_a_tune_run_recorded(tmp_path):
         rows = lad["gains"][name]
         assert [r["q"] for r in rows] == [1, 4] and rows[0]["ratio_max"] == 1.0 and rows[0]["nonfinite"] == 0
         assert abs(rows[1]["ratio_max"] - 1.0) < 1e-3 and rows[1]["median_ise_mm2s"] > 0
+        assert rows[1]["max_s_over_rho"] == pytest.approx(rows[0]["max_s_over_rho"], rel=1e-3)
+        assert rows[0]["max_s_over_rho"] > 0 and rows[0]["max_peak_e1_mm"] > 0
     assert json.loads((tmp_path / "l.json").read_text())["plants"] == 3
+    first, second = lad["gains"]["tuned"]
+    assert first["ratio_median_previous"] is None and first["up_from_previous"] is None
+    # the step before the second is the first: its ratio is the ratio to the reference step
+    assert second["ratio_median_previous"] == pytest.approx(second["ratio_median"], rel=1e-12)
+    assert 0.0 <= second["up_from_previous"] <= 1.0
+    # the same ladder from the run's gains file: the same tuned rows (θ from gains.toml, not history.json)
+    by_gains = step_ladder.ladder(tmp_path / "t" / "gains.toml", case_file=str(case), n=3, steps=(1, 4))
+    for a_row, b_row in zip(lad["gains"]["tuned"], by_gains["gains"]["tuned"]):
+        assert b_row["median_ise_mm2s"] == pytest.approx(a_row["median_ise_mm2s"], rel=1e-9)
     # the burst probe on one of those held-out plants: a 1e-12 nudge stays tiny on a 0.2 s run
     # (no burst yet), and the frozen abscissa is sampled along the run
     from experiments import burst_probe
