@@ -1,6 +1,6 @@
 """Held-out summaries of the paper's gains and a gains file's, at the case's step and at a quarter of it.
 
-    python -m experiments.scenario_heldout GAINS.toml [--n 1000] [--out OUT.json] [--T 20] [--steps 2]
+    python -m experiments.scenario_heldout GAINS.toml [--n 1000] [--out OUT.json] [--T 20] [--steps 2] [--dt 6.25e-5]
         [--case paper_sim_uncertain|rig_case1_uncertain|PATH] [--which paper,tuned]
 
 N unseen plants of the case's uncertainty (default phajax/cases/paper_sim_uncertain.toml) at seed +
@@ -37,6 +37,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--T", type=float, default=None, help="horizon [s], window its last fifth (default: the case's)")
     ap.add_argument("--steps", type=int, choices=(1, 2), default=2,
                     help="2: the case's step and a quarter of it; 1: the case's step only")
+    ap.add_argument("--dt", type=float, default=None,
+                    help="the first step [s] (default: the case's); a result whose run refined its step is judged there")
     ap.add_argument("--case", default="paper_sim_uncertain", help="a shipped case's name or a case file with [uncertainty]")
     ap.add_argument("--which", default="paper,tuned", help="which gains to run: paper, tuned or both")
     a = ap.parse_args(argv)
@@ -47,6 +49,10 @@ def main(argv=None) -> dict:
         win = {"T": a.T, "window": (0.8 * a.T, a.T)}
         target = (dataclasses.replace(target, config=dataclasses.replace(target.config, **win)) if lc.rig is not None
                   else dataclasses.replace(target, **win))
+    if a.dt is not None:
+        if not a.dt > 0:
+            ap.error(f"--dt = {a.dt!r}: must be a step > 0 [s]")
+        target = sc.at_step(target, a.dt)
     tuned = load(path, gains=a.gains).case.gains
     param = Parameterisation("spc")
     s = sc.Settings(stiffness=0.0) if lc.rig is not None else sc.Settings()

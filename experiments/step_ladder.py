@@ -46,7 +46,7 @@ def load_run(out_dir: Path, sets=(), case_file: str = CASE):
     """(loaded case, tuning plan, history) of a finished run: ``out_dir`` its folder or its history.json."""
     raw = case_mod.override(case_mod.read_case(case_file), list(sets))
     loaded = case_mod.parse(raw)
-    plan = tuning_plan(raw.get("tuning"), loaded.controller, rig=False)
+    plan = tuning_plan(raw.get("tuning"), loaded.controller, rig=False, case=loaded.case)
     path = Path(out_dir)
     if path.suffix == ".toml":  # a gains file: the case's own gains against it
         ev = sc.evaluator(loaded.case, plan.param, loaded.config, plan.settings)

@@ -38,7 +38,7 @@ CASE = "phajax/cases/paper_sim_uncertain.toml"
 def recheck(out_dir: Path, sets=(), case_file: str = CASE, with_rounds: bool = False) -> dict:
     raw = case_mod.override(case_mod.read_case(case_file), list(sets))
     loaded = case_mod.parse(raw)
-    plan = tuning_plan(raw.get("tuning"), loaded.controller, rig=False)
+    plan = tuning_plan(raw.get("tuning"), loaded.controller, rig=False, case=loaded.case)
     s = plan.settings
     hist = json.loads((Path(out_dir) / "history.json").read_text())
     spec = unc.parse(loaded.uncertainty, loaded.case)

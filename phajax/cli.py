@@ -474,7 +474,7 @@ def _cmd_tune(args) -> int:
         raise CaseError(f"--samples = {args.samples!r}: must be a whole number > 0")
     loaded = case_mod.parse(raw)
     plan = tcfg.plan(raw.get("tuning"), loaded.controller, steps=args.steps, samples=args.samples,
-                     rig=loaded.rig is not None)
+                     rig=loaded.rig is not None, case=loaded.case)
     plan.param.from_gains(loaded.case.gains, loaded.case.kb, 0.0)  # starting gains valid, before anything is written
     out = _out(args)
     if plan.method == "scenario":

@@ -48,6 +48,35 @@ def test_box_bounds_hold_for_any_theta():
         assert 1e3 <= k1 <= 1e7
 
 
+def test_k2_offset_searches_the_fast_loops_rate_and_reads_b3_from_the_model():
+    """tuning.k2_offset: θ_k2 = ln(k2 + b3) with b3 = Ct·mismatch.b3·(1/V1 + 1/V2) of the controller's model at
+    the start (computed here by hand from the case's numbers); the gains round-trip, the box floor keeps
+    k2 ≥ 1e-6·b3, other gains are untouched, and the option refuses a law without k2 and a missing case."""
+    lc = parse({"controller": {"kind": "spc"}})
+    m = lc.case.model
+    v1 = float(m.nominal.V01 + m.nominal.A * lc.case.x0.x1)
+    v2 = float(m.nominal.V02 - m.nominal.A * lc.case.x0.x1)
+    b3 = float(m.nominal.Ct * m.mismatch.b3) * (1 / v1 + 1 / v2)
+    p = tcfg.plan({"k2_offset": True}, "spc", case=lc.case).param
+    assert p.offsets["k2"] == pytest.approx(b3, rel=1e-12) and 1e-9 < b3 < 1e-8
+    plain = Parameterisation("spc")
+    th, th_plain = p.from_gains(lc.case.gains, lc.case.kb, 0.0), plain.from_gains(lc.case.gains, lc.case.kb, 0.0)
+    k = p.names.index("k2")
+    assert float(th[k]) == pytest.approx(np.log(float(lc.case.gains.k2) + b3), rel=1e-14)
+    np.testing.assert_array_equal(np.delete(np.asarray(th), k), np.delete(np.asarray(th_plain), k))
+    g = p.to_gains(th, lc.case.kb, 0.0)
+    assert float(g.k2) == pytest.approx(float(lc.case.gains.k2), rel=1e-9)
+    floor = p.theta_floor()
+    assert np.isinf(floor).sum() == 5 and float(p.to_gains(jnp.asarray(np.where(np.isinf(floor), 0.0, floor)),
+                                                           lc.case.kb, 0.0).k2) == pytest.approx(1e-6 * b3, rel=1e-6)
+    with pytest.raises(CaseError, match="k2_offset.*spc"):
+        tcfg.plan({"k2_offset": True}, "rnc", case=lc.case)
+    with pytest.raises(CaseError, match="k2_offset.*model"):
+        tcfg.plan({"k2_offset": True}, "spc")
+    with pytest.raises(CaseError, match="offset on k2"):
+        Parameterisation("spc", offsets={"k2": 0.0})
+
+
 @functools.lru_cache(maxsize=None)  # compiled once per mode, shared by the gradient tests
 def _problem(grad):
     lc = parse({**SHORT, "controller": {"kind": "spc"}})

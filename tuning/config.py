@@ -29,6 +29,7 @@ which the scenario tuner does not run yet). The keys of ``method = "adam"``:
 from __future__ import annotations
 
 from phajax.errors import CaseError, items, known_keys
+from phajax.params import model_coefficients
 
 import math
 from typing import NamedTuple
@@ -57,9 +58,10 @@ class Plan(NamedTuple):
     objective: Objective | None
 
 
-def plan(raw: dict | None, controller: str, *, steps=None, samples=None, rig: bool = False) -> Plan:
+def plan(raw: dict | None, controller: str, *, steps=None, samples=None, rig: bool = False, case=None) -> Plan:
     """``[tuning]`` → :class:`Plan`. ``steps``/``samples`` override the budget (Adam steps or scenario
-    rounds) and the training plants."""
+    rounds) and the training plants. ``case`` (:class:`phajax.case.Case`): needed where ``k2_offset``
+    reads b3 from the controller's model."""
     if raw is not None and not isinstance(raw, dict):
         raise CaseError(f"tuning = {raw!r}: must be a table")
     raw = dict(raw or {})
@@ -84,7 +86,20 @@ def plan(raw: dict | None, controller: str, *, steps=None, samples=None, rig: bo
         raw["rounds"] = steps
     if samples is not None:
         raw["samples"] = samples
-    return Plan(method, param, scenario.Settings(**raw), None)
+    settings = scenario.Settings(**raw)
+    if settings.k2_offset:
+        param = Parameterisation(controller, param.bounds, offsets={"k2": k2_offset(controller, case)})
+    return Plan(method, param, settings, None)
+
+
+def k2_offset(controller: str, case) -> float:
+    """b3 of the controller's model at the start position [1/(s·Pa)]: SPC's fast loop decays at k2 + b3."""
+    if controller != "spc":
+        raise CaseError(f"tuning.k2_offset = true: only for controller.kind = \"spc\" (k2 + b3 is its fast "
+                        f"loop's rate), not {controller!r}")
+    if case is None:
+        raise CaseError("tuning.k2_offset = true: the case's model is needed to read b3")
+    return float(model_coefficients(case.model, case.x0.x1).b3)
 
 
 def _bounds(bounds, controller) -> Parameterisation:

@@ -3,13 +3,18 @@
 * every positive gain is exp(θ) (gains span 1e-10 … 1e6, so log space);
 * a gain that its law bounds by the others (``Controller.bounded``; SPC's ρ, condition (38)) is
   σ(θ)·bound, e.g. ρ = σ(θ_ρ)·r·(kb − |e1(0)|), so the condition holds for every θ;
-* an optional box [low, high] on a gain maps it as low·(high/low)^σ(θ) instead.
+* an optional box [low, high] on a gain maps it as low·(high/low)^σ(θ) instead;
+* an optional offset c > 0 on a gain maps it as exp(θ) − c, i.e. θ = ln(gain + c): for a gain that
+  acts only through gain + c (SPC's k2 in the fast loop's rate k2 + b3, A_η of eq. (49)), so that θ
+  moves what the loop feels. Below c the plain log scale is flat (k2 ≪ b3 changes nothing) and a
+  search cannot tell where to go; :meth:`Parameterisation.theta_floor` keeps the gain ≥ 1e-6·c.
 
 The paper's SPC preset sits on the boundary of (38) (σ = 1); it is mapped to σ = 1 − 1e-6.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import jax
@@ -19,6 +24,7 @@ from phajax.case import CaseError
 from phajax.controllers import get
 
 SIGMA_EDGE = 1e-6
+OFFSET_FLOOR = 1e-6  # an offset gain is kept at ≥ this × its offset
 
 
 def _logit(p):
@@ -30,6 +36,7 @@ def _logit(p):
 class Parameterisation:
     controller: str
     bounds: dict = field(default_factory=dict)  # gain name -> (low, high)
+    offsets: dict = field(default_factory=dict)  # gain name -> c > 0: θ = ln(gain + c)
 
     def __post_init__(self):
         fields = get(self.controller).gains_type._fields
@@ -42,10 +49,21 @@ class Parameterisation:
             lo, hi = b
             if not (0 < lo < hi):
                 raise CaseError(f"tuning.bounds.{k} = {list(b)!r}: must be [low, high] with 0 < low < high")
+        for k, c in self.offsets.items():
+            if k not in fields or k in get(self.controller).bounded or k in self.bounds:
+                raise CaseError(f"an offset on {k}: must be a free, unbounded gain of {self.controller}")
+            if not float(c) > 0:
+                raise CaseError(f"the offset on {k} = {c!r}: must be > 0")
 
     @property
     def names(self) -> tuple:
         return get(self.controller).gains_type._fields
+
+    def theta_floor(self):
+        """The least θ of each coordinate (−∞ but where an offset c keeps the gain ≥ 1e-6·c): the
+        search boxes start here at the lowest."""
+        return [math.log1p(OFFSET_FLOOR) + math.log(self.offsets[k]) if k in self.offsets else -math.inf
+                for k in self.names]
 
     def to_gains(self, theta, kb, e1_0):
         """Gains for the unconstrained vector θ."""
@@ -57,6 +75,8 @@ class Parameterisation:
             if k in self.bounds:
                 lo, hi = self.bounds[k]
                 g[k] = lo * (hi / lo) ** jax.nn.sigmoid(theta[i])
+            elif k in self.offsets:
+                g[k] = jnp.exp(theta[i]) - self.offsets[k]
             else:
                 g[k] = jnp.exp(theta[i])
         if law.bounded:
@@ -86,6 +106,8 @@ class Parameterisation:
                 if not lo <= v <= hi:
                     raise CaseError(f"controller.{k} = {v!r}: outside tuning.bounds.{k} = [{lo!r}, {hi!r}]")
                 th.append(_logit(jnp.log(v / lo) / jnp.log(hi / lo)))
+            elif k in self.offsets:
+                th.append(jnp.log(jnp.asarray(v + self.offsets[k])))
             else:
                 th.append(jnp.log(jnp.asarray(v)))
         return jnp.stack([jnp.asarray(t, dtype=float) for t in th])

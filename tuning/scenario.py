@@ -168,6 +168,11 @@ class Settings:
     patience: int = 30  # strategy = "population": generations without a 0.01 gain in F before it stops
     archive: int = 16  # strategy = "population": best feasible members kept, re-judged on every plant that joins S
     search_seed: int = 1  # strategy = "population": CMA-ES's seed (>= 1; pycma reads 0 as "from the clock")
+    k2_offset: bool = False  # SPC: search k2 as ln(k2 + b3), b3 of the controller's model at the start position
+    # (the fast loop's rate, A_η of eq. (49)); False, the default: ln k2 (docs/scenario_tuning.md, "k2 as the fast loop's rate")
+    drift: float = 0.0  # the round check also holds the median plant's ISE ratio at a quarter step to within
+    # this of 1, and with strategy = "population" every would-be incumbent is vetted by that check before it
+    # is believed (0, the default: off; docs/scenario_tuning.md, "Vetting the incumbent for drift")
 
     def __post_init__(self):
         if self.strategy not in STRATEGIES:
@@ -188,6 +193,7 @@ class Settings:
         _finite("stiffness", self.stiffness, 0.0, RK4_REAL_BOUND)
         _finite("u_max", self.u_max, 0.0)
         _finite("resolution", self.resolution, 0.0)
+        _finite("drift", self.drift, 0.0)
         if self.solver == "gn" and self.measure != "logmean":
             raise CaseError(f"tuning.measure = {self.measure!r}: solver = \"gn\" models the mean log ISE only; "
                             "use measure = \"logmean\" or solver = \"slsqp\"")
@@ -580,7 +586,7 @@ def evaluator(case, param: Parameterisation, config, settings: Settings, stiffne
     shape = (settings.margin, settings.constraint, settings.stiffness, settings.u_max, settings.resolution, stiffness_dt,
              settings.bursts)
     run = (id(config.params), config.config, config.seed) if isinstance(config, RigSetup) else config
-    key = (id(case), param.controller, repr(sorted(param.bounds.items())), run, shape)
+    key = (id(case), param.controller, repr(sorted(param.bounds.items())), repr(sorted(param.offsets.items())), run, shape)
     if key not in _EVALUATORS:
         _EVALUATORS[key] = Evaluator(case, param, config, settings, stiffness_dt=stiffness_dt)
     return _EVALUATORS[key]
@@ -666,6 +672,8 @@ class State:
     least: list | None = None  # [θ, V] of the least violating member seen (returned if none is ever feasible)
     gens: list = field(default_factory=list)  # one row per generation
     stopped: str = ""  # "" while the search runs, then "converged" or "budget"
+    vetted: list = field(default_factory=list)  # with drift > 0: the θ that passed the vet at the current step
+    vet_counts: list = field(default_factory=lambda: [0, 0])  # ... and the vets done, and refused, in the run
 
     def save(self, path: Path, meta: dict):
         d = dataclasses.asdict(self)
@@ -1295,16 +1303,36 @@ def round_check(case, param, config, settings: Settings, theta, plants: dict) ->
     held to the bounds, not to the margin. What it catches is the optimiser using the integrator: on
     seed 2028 of the default run, RK4 at the case's step damped a growing 536 Hz mode of the loop, and
     the last round's result needed 89 V at a quarter step where it needed 3.7 V at the case's
-    (docs/scenario_tuning.md, "The default run on other seeds")."""
+    (docs/scenario_tuning.md, "The default run on other seeds").
+
+    With ``drift`` > 0 the objective too: the plants are run at the training step as well, and the
+    median over the plants of ISE(dt/4)/ISE(dt) must lie within ``drift`` of 1. A converged loop moves
+    by RK4's error (1e-8 to 2e-7 on the 5 s runs of the default case's ready results); basin B of the
+    naive start drifts by 1.5e-3 to 3e-2, on most plants the same way (docs/scenario_tuning.md, "Basin B
+    does not converge with the step"). The constraints above cannot see that: its peaks settle."""
     fine = at_step(config, step_of(config) / 4)
-    ev = evaluator(case, param, fine, dataclasses.replace(settings, stiffness=0.0))
-    v = ev.values(theta, plants)
+    quiet = dataclasses.replace(settings, stiffness=0.0)
+    v = evaluator(case, param, fine, quiet).values(theta, plants)
     limit = -math.log1p(-settings.margin)
     hmax = v["h"].max(axis=0)
-    return {"dt": step_of(config), "dt_fine": step_of(fine), "n": _n(plants), "limit": limit,
-            "hmax_by": dict(zip(ev.constraint_names, hmax.tolist())), "nonfinite": int(np.sum(~v["finite"])),
-            "max_abs_u": float(np.max(v["max_abs_u"])),
-            "passed": bool(np.all(v["finite"]) and float(hmax.max()) <= limit)}
+    passed = bool(np.all(v["finite"]) and float(hmax.max()) <= limit)
+    out = {"dt": step_of(config), "dt_fine": step_of(fine), "n": _n(plants), "limit": limit,
+           "hmax_by": dict(zip(evaluator(case, param, fine, quiet).constraint_names, hmax.tolist())),
+           "nonfinite": int(np.sum(~v["finite"])), "max_abs_u": float(np.max(v["max_abs_u"]))}
+    if settings.drift > 0:
+        c = evaluator(case, param, config, quiet).values(theta, plants)
+        both = np.asarray(v["finite"], bool) & np.asarray(c["finite"], bool)
+        ratio = np.exp(np.asarray(v["logise"])[both] - np.asarray(c["logise"])[both])
+        out["drift"] = float(abs(np.median(ratio) - 1.0)) if both.any() else math.inf
+        out["drift_limit"] = settings.drift
+        passed = passed and out["drift"] <= settings.drift
+    return {**out, "passed": passed}
+
+
+def round_check_cost(settings: Settings, n: int) -> int:
+    """Simulation-equivalents of one :func:`round_check` on ``n`` plants: a quarter step is 4 runs, and
+    with ``drift`` one more at the training step."""
+    return (5 if settings.drift > 0 else 4) * n
 
 
 def joint_rank_test(step: dict, nudges: list, dt_tol: float) -> tuple:
@@ -1422,7 +1450,9 @@ def open_run(case, param: Parameterisation, config, spec: unc.Spec | None, theta
     train = training_config(config, settings, st.T or None)  # the rounds' horizon: tuning.horizon, or the case's
     run_cfg = train if st.dt == step_of(config) else at_step(train, st.dt)  # the training step
     ev = evaluator(case, param, run_cfg, settings, stiffness_dt=step_of(config))  # the gains keep the case's step
-    return Run(st, theta0, theta0 - settings.box, theta0 + settings.box, n_set, rig, base, pool, train, run_cfg,
+    # the box: ±box around the start, and not below where an offset gain would reach 0 (Parameterisation.theta_floor)
+    lower = np.minimum(theta0, np.maximum(theta0 - settings.box, np.asarray(param.theta_floor(), float)))
+    return Run(st, theta0, lower, theta0 + settings.box, n_set, rig, base, pool, train, run_cfg,
                ev, t_start)
 
 
@@ -1465,7 +1495,7 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
         st.anchors.append(theta.tolist())
         if st.round == 0 and settings.explore:
             def vet(th, prob=prob, plants=plants, run_cfg=run_cfg):
-                counter.value_plants += 4 * prob.n * counter.weight
+                counter.value_plants += round_check_cost(settings, prob.n) * counter.weight
                 return round_check(case, param, run_cfg, settings, th, plants)["passed"]
 
             theta = explore(prob, theta, lower, upper, settings, st.log, check=vet if settings.refine else None)
@@ -1475,7 +1505,7 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
         rc = None
         if len(st.refinements) < settings.refine:
             rc = round_check(case, param, run_cfg, settings, theta, plants)
-            counter.value_plants += 4 * prob.n * counter.weight
+            counter.value_plants += round_check_cost(settings, prob.n) * counter.weight
         if rc is not None and not rc["passed"]:
             st.refinements.append({"round": st.round, **rc})
             st.dt, counter.weight = rc["dt_fine"], 4 * counter.weight
