@@ -120,38 +120,3 @@ def test_ranks_put_feasible_members_first_and_break_ties_at_the_resolution_by_ma
     r = pop.ranks(v, f, hmax, -12.0)
     assert list(np.argsort(r, kind="stable")) == [3, 2, 0, 4, 1]
     assert pop.rank_key(-15.0, -0.05, -12.0) == (-12.0, -0.05) and pop.rank_key(-15.0, -0.05, None) == (-15.0, 0.0)
-
-
-def test_the_drift_vet_refuses_every_would_be_incumbent_when_no_loop_can_pass(setup):
-    # drift = 1e-15 is below RK4's own error at a quarter step (about 1e-8 on these runs): every vetted member is
-    # refused, leaves the archive and ranks behind every infeasible one; no member is ever the incumbent, so no
-    # pool check runs, and the run returns the least violating point, marked not done
-    lc, spec, ev, theta0 = setup
-    res = pop.tune(lc.case, PARAM, CFG, spec, theta0, settings=sc.Settings(**{**BASE, "drift": 1e-15, "budget": 200.0}),
-                   log=None)
-    st = res.state
-    vetted, refused = st.vet_counts
-    assert vetted > 0 and refused == vetted and st.vetted == [] and st.archive == []
-    assert st.rounds == [] and not st.done
-    assert 0 < st.gens[-1]["refused"] == st.gens[-1]["vetted"] <= vetted  # (the end vets down the archive too)
-    assert st.log[-1]["vetted"] == vetted and st.log[-1]["refused"] == refused
-
-
-def test_the_drift_vet_passes_converged_members_and_changes_no_rank_until_it_refuses_one(setup, full):
-    # drift = 0.5, far above RK4's error: a vet fails only where the quarter step breaks a bound (the round
-    # check's other half). Until the first refusal CMA-ES is told the plain run's ranks, so the incumbents are
-    # the plain run's; the returned point passes the same check run again; vets add to the simulation count
-    lc, spec, ev, theta0 = setup
-    s = sc.Settings(**{**BASE, "drift": 0.5})
-    res = pop.tune(lc.case, PARAM, CFG, spec, theta0, settings=s, log=None)
-    st = res.state
-    vetted, refused = st.vet_counts
-    assert vetted > refused and res.theta.tolist() in st.vetted
-    again = sc.round_check(lc.case, PARAM, CFG, s, res.theta, sc._scenarios(
-        sc.plant_values(spec, sc.SET_OFFSET, np.arange(2)), sc.plant_values(spec, sc.POOL_OFFSET, np.arange(8)), st))
-    assert again["drift"] <= 0.5  # (its bounds were vetted on S as it was then; the drift is the loop's)
-    k = next((i for i, g in enumerate(st.gens) if g["refused"]), len(st.gens))
-    k = min(k, len(full.state.gens))
-    assert k > 3
-    assert [g["best_f"] for g in st.gens[:k]] == [g["best_f"] for g in full.state.gens[:k]]
-    assert all(a["sim_equivalents"] > b["sim_equivalents"] for a, b in zip(st.gens[1:k], full.state.gens[1:k]))

@@ -559,22 +559,3 @@ def test_explore_returns_the_best_feasible_member_that_passes_the_check(setup):
     assert not np.array_equal(th2, calls[0])  # the refused member is not returned
     with pytest.raises(CaseError, match="tuning.explore"):
         sc.Settings(explore=-1)
-
-
-def test_the_round_check_with_drift_holds_the_median_plants_ise_ratio(setup):
-    """drift > 0: the round check also runs the plants at the training step and holds the median over them of
-    ISE(dt/4)/ISE(dt) to within drift of 1. At the paper gains on the short run RK4's error is far below 1e-2
-    and far above 1e-15, so the check passes at the first and fails at the second, with the same ratio, which
-    is the one two independent evaluations at the two steps give."""
-    lc, spec, ev, theta0, plants = setup
-    quiet = sc.Settings(stiffness=0.0)
-    a = sc.evaluator(lc.case, PARAM, CFG, quiet).values(theta0, plants)
-    b = sc.evaluator(lc.case, PARAM, sc.at_step(CFG, CFG.dt / 4), quiet).values(theta0, plants)
-    expect = abs(float(np.median(np.asarray(b["ise"]) / np.asarray(a["ise"]))) - 1.0)
-    assert 1e-15 < expect < 1e-2, expect  # the case tests both sides
-    loose = sc.round_check(lc.case, PARAM, CFG, sc.Settings(drift=1e-2), theta0, plants)
-    tight = sc.round_check(lc.case, PARAM, CFG, sc.Settings(drift=1e-15), theta0, plants)
-    plain = sc.round_check(lc.case, PARAM, CFG, sc.Settings(), theta0, plants)
-    assert loose["passed"] and not tight["passed"] and plain["passed"] and "drift" not in plain
-    assert loose["drift"] == pytest.approx(expect, rel=1e-6, abs=1e-15) and tight["drift"] == loose["drift"]
-    assert sc.round_check_cost(sc.Settings(drift=1e-2), 3) == 15 and sc.round_check_cost(sc.Settings(), 3) == 12

@@ -73,6 +73,10 @@ def test_k2_offset_searches_the_fast_loops_rate_and_reads_b3_from_the_model():
         tcfg.plan({"k2_offset": True}, "rnc", case=lc.case)
     with pytest.raises(CaseError, match="k2_offset.*model"):
         tcfg.plan({"k2_offset": True}, "spc")
+    with pytest.raises(CaseError, match="k2_offset.*bounds.k2"):
+        tcfg.plan({"k2_offset": True, "bounds": {"k2": [1e-12, 1e-6]}}, "spc", case=lc.case)
+    with pytest.raises(CaseError, match="tuning.k2_offset = 1: must be true or false"):
+        tcfg.plan({"k2_offset": 1}, "spc", case=lc.case)
     with pytest.raises(CaseError, match="offset on k2"):
         Parameterisation("spc", offsets={"k2": 0.0})
 

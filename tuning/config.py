@@ -88,6 +88,8 @@ def plan(raw: dict | None, controller: str, *, steps=None, samples=None, rig: bo
         raw["samples"] = samples
     settings = scenario.Settings(**raw)
     if settings.k2_offset:
+        if "k2" in param.bounds:
+            raise CaseError("tuning.k2_offset = true and tuning.bounds.k2 both map k2: give one of them")
         param = Parameterisation(controller, param.bounds, offsets={"k2": k2_offset(controller, case)})
     return Plan(method, param, settings, None)
 

@@ -45,7 +45,6 @@ from . import scenario as sc
 from .parameterisation import Parameterisation
 
 FINAL_TRIES = 4  # pool passes at the end, down the archive, for a returned point the pool is clean at
-VET_TRIES = 2  # with drift > 0: would-be incumbents vetted per generation, at most (as tuning.scenario.explore)
 GAIN = 0.01  # an improvement of F by more than this restarts the patience
 
 
@@ -195,7 +194,6 @@ def tune(case, param: Parameterisation, config, spec, theta0, *, settings: sc.Se
         r.ev = sc.evaluator(case, param, r.run_cfg, s, stiffness_dt=sc.step_of(config))
         st.archive = rejudge(r.ev, st.archive, plants(), s, counter, r.n_set)
         st.checked, st.clean, st.last_gain = None, False, st.gen
-        st.vetted = []  # (vetted at the step or horizon before)
 
     if st.gen == 0 and not st.gens:  # the start itself: if it is feasible, it is the first incumbent
         v, f, h0 = problem().many(r.theta0[None])  # (V, F, max h)
@@ -203,35 +201,6 @@ def tune(case, param: Parameterisation, config, spec, theta0, *, settings: sc.Se
             st.archive = _keep([], r.theta0[None], f, h0, s.archive, cutoff_of(r.ev, s))
         else:
             st.least = [r.theta0.tolist(), float(v[0])]
-
-    def vetted(theta) -> bool:
-        """Whether θ may be the incumbent: with ``drift`` > 0 only once it has passed the vet at this step."""
-        return s.drift <= 0 or list(theta) in st.vetted
-
-    def vet_top(pop=None, v=None):
-        """With ``drift`` > 0: the archive's best, while it is not vetted, through the round check with the
-        drift test (at most VET_TRIES per call). One that passes is the incumbent; one that fails leaves the
-        archive, and if it is a member of this generation (``pop``) it ranks behind every infeasible one, so
-        the search learns to leave the region where the integrator flatters F. Returns ``v``."""
-        tries = 0
-        while s.drift > 0 and st.archive and not vetted(st.archive[0][0]) and tries < VET_TRIES:
-            th = st.archive[0][0]
-            rc = sc.round_check(case, param, r.run_cfg, s, np.asarray(th), plants())
-            counter.value_plants += sc.round_check_cost(s, sc._n(plants())) * counter.weight
-            tries += 1
-            st.vet_counts[0] += 1
-            if rc["passed"]:
-                st.vetted.append(th)
-                continue
-            st.vet_counts[1] += 1
-            st.archive = st.archive[1:]
-            if pop is not None:
-                for i in np.flatnonzero(np.all(pop == np.asarray(th), axis=1)):
-                    v[i] = 1e3 + float(np.max(v))  # behind every infeasible member (ranks: 1e3 + V)
-        return v
-
-    def incumbent():
-        return st.archive[0][0] if st.archive and vetted(st.archive[0][0]) else None
 
     def search():
         """Generations until the incumbent converges or the budget is spent (``st.stopped`` says which)."""
@@ -243,31 +212,25 @@ def tune(case, param: Parameterisation, config, spec, theta0, *, settings: sc.Se
             pop = np.asarray(es.ask())
             v, f, hmax = prob.many(pop)
             cut_f = cutoff_of(r.ev, s)
+            es.tell(list(pop), ranks(v, f, hmax, cut_f).tolist())
+            rng = np.random.get_state()
             st.gen += 1
             ok = v == 0
             before = rank_key(*st.archive[0][1:], cut_f) if st.archive else (math.inf, math.inf)
             if ok.any():
                 st.archive = _keep(st.archive, pop[ok], f[ok], hmax[ok], s.archive, cut_f)
-                v = vet_top(pop, v)
-                ok = v == 0
-            if ok.any() and st.archive:
                 now = rank_key(*st.archive[0][1:], cut_f)
                 if now[0] < before[0] - GAIN or (now[0] == before[0] and now[1] < before[1] - GAIN):
                     st.last_gain = st.gen
-            elif not ok.any() and (st.least is None or v.min() < st.least[1]):
+            elif st.least is None or v.min() < st.least[1]:
                 st.least = [pop[int(np.argmin(v))].tolist(), float(v.min())]
-            es.tell(list(pop), ranks(v, f, hmax, cut_f).tolist())
-            rng = np.random.get_state()
-            inc = incumbent()
+            inc = st.archive[0][0] if st.archive else None
             if pool is not None and inc is not None and st.gen % s.every == 0 and st.checked != inc:
                 pool_check(inc)
-                inc = incumbent()
-            row = {"generation": st.gen, "sim_equivalents": counter.sim_equivalents(),
-                   "wall_s": time.time() - r.t_start, "best_f": st.archive[0][1] if st.archive else None,
-                   "feasible": int(ok.sum()), "set_size": prob.n, "sigma": float(es.sigma), "dt": st.dt}
-            if s.drift > 0:
-                row.update(vetted=st.vet_counts[0], refused=st.vet_counts[1])
-            st.gens.append(row)
+                inc = st.archive[0][0] if st.archive else None
+            st.gens.append({"generation": st.gen, "sim_equivalents": counter.sim_equivalents(),
+                            "wall_s": time.time() - r.t_start, "best_f": st.archive[0][1] if st.archive else None,
+                            "feasible": int(ok.sum()), "set_size": prob.n, "sigma": float(es.sigma), "dt": st.dt})
             if progress:
                 progress(min(99, int(100 * counter.sim_equivalents() / limit)), 100,
                          f"F {st.archive[0][1]:.4g}" if st.archive else "no feasible member yet")
@@ -281,7 +244,7 @@ def tune(case, param: Parameterisation, config, spec, theta0, *, settings: sc.Se
         """The round check and the late check at a converged incumbent; False if either changed the search."""
         if len(st.refinements) < s.refine:  # the step follows the candidate (tuning.scenario.round_check)
             rc = sc.round_check(case, param, r.run_cfg, s, th, plants())
-            counter.value_plants += sc.round_check_cost(s, sc._n(plants())) * counter.weight
+            counter.value_plants += 4 * sc._n(plants()) * counter.weight
             if not rc["passed"]:
                 refine({"kind": "round_check", **rc})
                 return False
@@ -307,12 +270,7 @@ def tune(case, param: Parameterisation, config, spec, theta0, *, settings: sc.Se
 
     def certify() -> int:
         """The returned point: one the pool is clean at, down the archive (at most FINAL_TRIES passes)."""
-        def settle():  # with drift > 0, the returned point is a vetted one
-            while s.drift > 0 and st.archive and not vetted(st.archive[0][0]):
-                vet_top()
-
         tries = 0
-        settle()
         while (pool is not None and st.archive and not (st.checked == st.archive[0][0] and st.clean)
                and tries < FINAL_TRIES):
             if st.checked == st.archive[0][0] and not st.rounds[-1]["added"]:
@@ -320,7 +278,6 @@ def tune(case, param: Parameterisation, config, spec, theta0, *, settings: sc.Se
                 # across its margin): another pass would see the same
             pool_check(st.archive[0][0])
             tries += 1
-            settle()
         return tries
 
     first_check = None
@@ -351,8 +308,6 @@ def tune(case, param: Parameterisation, config, spec, theta0, *, settings: sc.Se
     st.log.append({"strategy": "population", "stop": stop, "generations": st.gen, "final_pool_checks": tries,
                    "archive": len(st.archive), "f": st.archive[0][1] if st.archive else None,
                    "sigma": float(es.sigma), "wall_s": time.time() - r.t_start})
-    if s.drift > 0:
-        st.log[-1].update(vetted=st.vet_counts[0], refused=st.vet_counts[1])
     say(f"[tune] {stop} after {st.gen} generations, {counter.sim_equivalents():.0f} sim-eq, |S| = "
         f"{sc._n(plants())}, F {st.log[-1]['f']}")
     return sc.close_run(case, param, config, spec, s, r, last_pool, progress, 99, 100, say, first_check)

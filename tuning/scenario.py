@@ -170,9 +170,6 @@ class Settings:
     search_seed: int = 1  # strategy = "population": CMA-ES's seed (>= 1; pycma reads 0 as "from the clock")
     k2_offset: bool = False  # SPC: search k2 as ln(k2 + b3), b3 of the controller's model at the start position
     # (the fast loop's rate, A_η of eq. (49)); False, the default: ln k2 (docs/scenario_tuning.md, "k2 as the fast loop's rate")
-    drift: float = 0.0  # the round check also holds the median plant's ISE ratio at a quarter step to within
-    # this of 1, and with strategy = "population" every would-be incumbent is vetted by that check before it
-    # is believed (0, the default: off; docs/scenario_tuning.md, "Vetting the incumbent for drift")
 
     def __post_init__(self):
         if self.strategy not in STRATEGIES:
@@ -193,7 +190,8 @@ class Settings:
         _finite("stiffness", self.stiffness, 0.0, RK4_REAL_BOUND)
         _finite("u_max", self.u_max, 0.0)
         _finite("resolution", self.resolution, 0.0)
-        _finite("drift", self.drift, 0.0)
+        if not isinstance(self.k2_offset, bool):
+            raise CaseError(f"tuning.k2_offset = {self.k2_offset!r}: must be true or false")
         if self.solver == "gn" and self.measure != "logmean":
             raise CaseError(f"tuning.measure = {self.measure!r}: solver = \"gn\" models the mean log ISE only; "
                             "use measure = \"logmean\" or solver = \"slsqp\"")
@@ -672,8 +670,6 @@ class State:
     least: list | None = None  # [θ, V] of the least violating member seen (returned if none is ever feasible)
     gens: list = field(default_factory=list)  # one row per generation
     stopped: str = ""  # "" while the search runs, then "converged" or "budget"
-    vetted: list = field(default_factory=list)  # with drift > 0: the θ that passed the vet at the current step
-    vet_counts: list = field(default_factory=lambda: [0, 0])  # ... and the vets done, and refused, in the run
 
     def save(self, path: Path, meta: dict):
         d = dataclasses.asdict(self)
@@ -1303,36 +1299,16 @@ def round_check(case, param, config, settings: Settings, theta, plants: dict) ->
     held to the bounds, not to the margin. What it catches is the optimiser using the integrator: on
     seed 2028 of the default run, RK4 at the case's step damped a growing 536 Hz mode of the loop, and
     the last round's result needed 89 V at a quarter step where it needed 3.7 V at the case's
-    (docs/scenario_tuning.md, "The default run on other seeds").
-
-    With ``drift`` > 0 the objective too: the plants are run at the training step as well, and the
-    median over the plants of ISE(dt/4)/ISE(dt) must lie within ``drift`` of 1. A converged loop moves
-    by RK4's error (1e-8 to 2e-7 on the 5 s runs of the default case's ready results); basin B of the
-    naive start drifts by 1.5e-3 to 3e-2, on most plants the same way (docs/scenario_tuning.md, "Basin B
-    does not converge with the step"). The constraints above cannot see that: its peaks settle."""
+    (docs/scenario_tuning.md, "The default run on other seeds")."""
     fine = at_step(config, step_of(config) / 4)
-    quiet = dataclasses.replace(settings, stiffness=0.0)
-    v = evaluator(case, param, fine, quiet).values(theta, plants)
+    ev = evaluator(case, param, fine, dataclasses.replace(settings, stiffness=0.0))
+    v = ev.values(theta, plants)
     limit = -math.log1p(-settings.margin)
     hmax = v["h"].max(axis=0)
-    passed = bool(np.all(v["finite"]) and float(hmax.max()) <= limit)
-    out = {"dt": step_of(config), "dt_fine": step_of(fine), "n": _n(plants), "limit": limit,
-           "hmax_by": dict(zip(evaluator(case, param, fine, quiet).constraint_names, hmax.tolist())),
-           "nonfinite": int(np.sum(~v["finite"])), "max_abs_u": float(np.max(v["max_abs_u"]))}
-    if settings.drift > 0:
-        c = evaluator(case, param, config, quiet).values(theta, plants)
-        both = np.asarray(v["finite"], bool) & np.asarray(c["finite"], bool)
-        ratio = np.exp(np.asarray(v["logise"])[both] - np.asarray(c["logise"])[both])
-        out["drift"] = float(abs(np.median(ratio) - 1.0)) if both.any() else math.inf
-        out["drift_limit"] = settings.drift
-        passed = passed and out["drift"] <= settings.drift
-    return {**out, "passed": passed}
-
-
-def round_check_cost(settings: Settings, n: int) -> int:
-    """Simulation-equivalents of one :func:`round_check` on ``n`` plants: a quarter step is 4 runs, and
-    with ``drift`` one more at the training step."""
-    return (5 if settings.drift > 0 else 4) * n
+    return {"dt": step_of(config), "dt_fine": step_of(fine), "n": _n(plants), "limit": limit,
+            "hmax_by": dict(zip(ev.constraint_names, hmax.tolist())), "nonfinite": int(np.sum(~v["finite"])),
+            "max_abs_u": float(np.max(v["max_abs_u"])),
+            "passed": bool(np.all(v["finite"]) and float(hmax.max()) <= limit)}
 
 
 def joint_rank_test(step: dict, nudges: list, dt_tol: float) -> tuple:
@@ -1495,7 +1471,7 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
         st.anchors.append(theta.tolist())
         if st.round == 0 and settings.explore:
             def vet(th, prob=prob, plants=plants, run_cfg=run_cfg):
-                counter.value_plants += round_check_cost(settings, prob.n) * counter.weight
+                counter.value_plants += 4 * prob.n * counter.weight
                 return round_check(case, param, run_cfg, settings, th, plants)["passed"]
 
             theta = explore(prob, theta, lower, upper, settings, st.log, check=vet if settings.refine else None)
@@ -1505,7 +1481,7 @@ def tune(case, param: Parameterisation, config, spec: unc.Spec | None, theta0, *
         rc = None
         if len(st.refinements) < settings.refine:
             rc = round_check(case, param, run_cfg, settings, theta, plants)
-            counter.value_plants += round_check_cost(settings, prob.n) * counter.weight
+            counter.value_plants += 4 * prob.n * counter.weight
         if rc is not None and not rc["passed"]:
             st.refinements.append({"round": st.round, **rc})
             st.dt, counter.weight = rc["dt_fine"], 4 * counter.weight
