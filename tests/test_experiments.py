@@ -217,6 +217,12 @@ def test_scenario_heldout_short_compares_the_paper_and_a_gains_file_at_two_steps
     rig = scenario_heldout.main([str(gains), "--case", "rig_case1_uncertain", "--n", "2", "--T", "0.3", "--steps", "1",
                                  "--which", "tuned"])
     assert list(rig) == ["2.5e-05"] and set(rig["2.5e-05"]) == {"tuned"} and rig["2.5e-05"]["tuned"]["n"] == 2
+    # --dt: a result whose run refined its step is judged from that step on; the same plants at the case's
+    # second step give the same numbers as the two-step pass above
+    fine = scenario_heldout.main([str(gains), "--n", "4", "--T", "0.2", "--dt", "6.25e-5", "--steps", "1"])
+    assert list(fine) == ["6.25e-05"] and fine["6.25e-05"] == out["6.25e-05"]
+    with pytest.raises(SystemExit):
+        scenario_heldout.main([str(gains), "--dt", "0"])
 
 
 @pytest.mark.slow  # a study's or benchmark's smoke run (10-28 s): out of CI for the suite's time

@@ -559,3 +559,30 @@ def test_explore_returns_the_best_feasible_member_that_passes_the_check(setup):
     assert not np.array_equal(th2, calls[0])  # the refused member is not returned
     with pytest.raises(CaseError, match="tuning.explore"):
         sc.Settings(explore=-1)
+
+
+def test_the_box_stops_where_an_offset_gain_would_reach_zero(setup):
+    """With k2 searched as ln(k2 + b3) (tuning.k2_offset), the run's box is ±box around the start but not below
+    k2 = 1e-6·b3: from the naive start's k2 = 5e-12 (b3/290) θ0 − box would give a negative k2. Every other
+    coordinate keeps ±box; the box's lowest k2 and the start's are what the parameterisation says."""
+    from tuning import config as tcfg
+    from tuning.parameterisation import Parameterisation
+
+    lc, spec, ev, theta0, plants = setup
+    b3 = tcfg.k2_offset("spc", lc.case)
+    param = Parameterisation("spc", offsets={"k2": b3})
+    naive = lc.case.gains._replace(k1=1e3, k2=5e-12, h1=5e7, h2=1e8, rho=6e-4, r=0.5)
+    th0 = np.asarray(param.from_gains(naive, ev.kb, ev.e1_0))
+    s = sc.Settings(samples=2, pool=4)
+    r = sc.open_run(lc.case, param, CFG, spec, th0, s, None, False, {}, lambda *a: None)
+    k = param.names.index("k2")
+    others = [i for i in range(6) if i != k]
+    np.testing.assert_array_equal(r.lower[others], th0[others] - s.box)
+    np.testing.assert_array_equal(r.upper, th0 + s.box)
+    low = param.to_gains(jnp.asarray(r.lower), ev.kb, ev.e1_0)
+    high = param.to_gains(jnp.asarray(r.upper), ev.kb, ev.e1_0)
+    assert float(low.k2) == pytest.approx(1e-6 * b3, rel=1e-6)
+    assert float(high.k2) == pytest.approx(1000 * (5e-12 + b3) - b3, rel=1e-9)  # the box's 1000x on k2 + b3
+    plain = sc.open_run(lc.case, PARAM, CFG, spec, np.asarray(PARAM.from_gains(naive, ev.kb, ev.e1_0)), s, None, False,
+                        {}, lambda *a: None)
+    assert float(PARAM.to_gains(jnp.asarray(plain.upper), ev.kb, ev.e1_0).k2) == pytest.approx(5e-9, rel=1e-9)
