@@ -169,7 +169,7 @@ class Settings:
     archive: int = 16  # strategy = "population": best feasible members kept, re-judged on every plant that joins S
     search_seed: int = 1  # strategy = "population": CMA-ES's seed (>= 1; pycma reads 0 as "from the clock")
     k2_offset: bool = False  # SPC: search k2 as ln(k2 + b3), b3 of the controller's model at the start position
-    # (the fast loop's rate, A_η of eq. (49)); False, the default: ln k2 (docs/scenario_tuning.md, "k2 as the fast loop's rate")
+    # (the fast loop's rate, A_η of eq. (49)); False, the default: ln k2 (docs/scenario_tuning.md, "From the naive start, with k2 as the fast loop's rate")
 
     def __post_init__(self):
         if self.strategy not in STRATEGIES:
