@@ -490,3 +490,29 @@ def test_the_gauss_newton_solver_and_explore_are_checked_before_anything_runs():
                      ({"solver": "gn", "measure": "cvar"}, "tuning.measure")):
         with pytest.raises(CaseError, match=key):
             tcfg.plan(bad, "spc")
+
+
+@pytest.mark.slow  # 35 s on the 2-core AMD (AVX2): out of CI for the suite's time (passed at this commit)
+def test_cli_population_run_with_k2_offset_writes_gains_from_theta_in_its_coordinates(tmp_path):
+    """`phajax tune` with k2_offset (and the population strategy, the pairing measured from the naive start):
+    history.json's θ are in ln(k2 + b3), gains.toml holds the gains themselves, and each is the other's
+    image through the offset; the start's θ_k2 is ln(k2 + b3) of the case's k2."""
+    case = tmp_path / "c.toml"
+    case.write_text('[controller]\nkind = "spc"\n[sim]\nT = 0.2\nwindow = [0.1, 0.2]\n[uncertainty]\nseed = 4\n'
+                    'm = { dist = "uniform", low = 6.4, high = 9.6 }\n[tuning]\nk2_offset = true\n'
+                    'strategy = "population"\nsamples = 2\npool = 8\nbudget = 150.0\nevery = 2\npatience = 3\n'
+                    'popsize = 4\narchive = 2\nchunk = 8\nheldout = 4\ncheck_plants = 2\nrefine = 0\nnudges = 0\n')
+    out = tmp_path / "t"
+    assert main(["tune", str(case), "--out", str(out), "--quiet"]) == 0
+    hist = json.loads((out / "history.json").read_text())
+    assert hist["settings"]["k2_offset"] is True
+    lc = load(str(case))
+    b3 = tcfg.k2_offset("spc", lc.case)
+    k = Parameterisation("spc").names.index("k2")
+    assert hist["theta0"][k] == pytest.approx(np.log(float(lc.case.gains.k2) + b3), rel=1e-14)
+    tuned = load(str(case), gains=str(out / "gains.toml")).case.gains
+    assert float(tuned.k2) == pytest.approx(np.exp(hist["theta"][k]) - b3, rel=1e-9) and float(tuned.k2) > 0
+    # a bad value is one line, exit status 2, nothing written
+    bad = tmp_path / "b.toml"
+    bad.write_text(case.read_text().replace("k2_offset = true", "k2_offset = 1"))
+    assert main(["tune", str(bad), "--out", str(tmp_path / "b")]) == 2 and not (tmp_path / "b").exists()
