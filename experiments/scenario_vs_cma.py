@@ -33,7 +33,6 @@ from phajax import uncertainty as unc
 from phajax.case import case_file, load
 from tuning import config as tcfg
 from tuning import scenario as sc
-from tuning.parameterisation import Parameterisation
 
 
 def problem(tune_dir: Path, case: str | None = None):
@@ -46,9 +45,7 @@ def problem(tune_dir: Path, case: str | None = None):
     s = sc.Settings(**{k: v for k, v in hist["settings"].items() if k in sc.Settings.keys()})
     lc = load(case or case_file("paper_sim_uncertain"))
     spec = unc.parse(lc.uncertainty, lc.case)
-    # θ in history.json is in the run's coordinates (tuning.k2_offset searches ln(k2 + b3))
-    param = (Parameterisation(lc.controller, offsets={"k2": tcfg.k2_offset(lc.controller, lc.case)}) if s.k2_offset
-             else Parameterisation(lc.controller))
+    param = tcfg.scenario_param(lc.controller, s, lc.case)  # history.json's θ are in the run's coordinates
     base = sc.plant_values(spec, sc.SET_OFFSET, np.arange(s.samples))
     pool = sc.plant_values(spec, sc.POOL_OFFSET, np.arange(s.pool))
     plants = sc._cat(base, sc._take(pool, np.asarray(st["added"], int))) if st["added"] else base

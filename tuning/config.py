@@ -87,11 +87,18 @@ def plan(raw: dict | None, controller: str, *, steps=None, samples=None, rig: bo
     if samples is not None:
         raw["samples"] = samples
     settings = scenario.Settings(**raw)
-    if settings.k2_offset:
-        if "k2" in param.bounds:
-            raise CaseError("tuning.k2_offset = true and tuning.bounds.k2 both map k2: give one of them")
-        param = Parameterisation(controller, param.bounds, offsets={"k2": k2_offset(controller, case)})
-    return Plan(method, param, settings, None)
+    return Plan(method, scenario_param(controller, settings, case, param.bounds), settings, None)
+
+
+def scenario_param(controller: str, settings, case=None, bounds=None) -> Parameterisation:
+    """The scenario tuner's θ coordinates for ``settings`` (with ``k2_offset``, k2 as ln(k2 + b3)): what
+    a run's history.json θ are in."""
+    bounds = bounds or {}
+    if not settings.k2_offset:
+        return Parameterisation(controller, bounds)
+    if "k2" in bounds:
+        raise CaseError("tuning.k2_offset = true and tuning.bounds.k2 both map k2: give one of them")
+    return Parameterisation(controller, bounds, offsets={"k2": k2_offset(controller, case)})
 
 
 def k2_offset(controller: str, case) -> float:
